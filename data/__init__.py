@@ -1,0 +1,1 @@
+"""Shipped data: rig configs and bottle presets."""

@@ -1,0 +1,1 @@
+"""Real hardware drivers, each behind the device interface of its kind (squeezelab.devices)."""

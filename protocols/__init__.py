@@ -1,0 +1,1 @@
+"""Protocols: the data-collection procedures, each an explicit state machine."""

@@ -1,0 +1,77 @@
+"""The ``squeezelab`` command line.
+
+Each command group lives in its own module and registers itself on
+:data:`app`.  :func:`main` maps the project's errors to one-line messages and
+exit codes: 2 for a bad config or bad usage, 1 for a device or data error,
+130 for an abort -- never a traceback for an operator's mistake.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+import typer
+from rich.console import Console
+
+app = typer.Typer(
+    name="squeezelab",
+    help="Collect, learn from and score instrumented squeeze-bottle demonstrations (simulated rig by default).",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    rich_markup_mode="rich",
+)
+console = Console()
+err_console = Console(stderr=True)
+
+config_app = typer.Typer(help="Show and check configs.", no_args_is_help=True)
+app.add_typer(config_app, name="config")
+sim_app = typer.Typer(help="The simulated rig: calibration against the paper.", no_args_is_help=True)
+app.add_typer(sim_app, name="sim")
+
+
+def _register() -> None:
+    # Importing a command module registers its commands on `app`.
+    from squeezelab.cli import collect, config_cmd, sim_cmd  # noqa: F401
+    import importlib
+
+    for optional in ("score", "train", "devices", "teleop", "reproduce"):
+        try:
+            importlib.import_module(f"squeezelab.cli.{optional}")
+        except ModuleNotFoundError as e:
+            if e.name != f"squeezelab.cli.{optional}":
+                raise
+
+
+def main(argv: list[str] | None = None) -> int:
+    from squeezelab.config import ConfigError
+    from squeezelab.devices import DeviceError
+    from squeezelab.episodes import EpisodeError
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    _register()
+    try:
+        app(args=argv, prog_name="squeezelab")
+    except SystemExit as e:         # typer/click exit normally through SystemExit
+        code = e.code
+        return code if isinstance(code, int) else (0 if code is None else 1)
+    except ConfigError as e:
+        err_console.print(f"[red]config error:[/] {e}", highlight=False)
+        return 2
+    except DeviceError as e:
+        err_console.print(f"[red]device error:[/] {e}", highlight=False)
+        if e.hint:
+            err_console.print(f"  hint: {e.hint}", highlight=False)
+        return 1
+    except EpisodeError as e:
+        err_console.print(f"[red]data error:[/] {e}", highlight=False)
+        return 1
+    except KeyboardInterrupt:
+        err_console.print("interrupted")
+        return 130
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,637 @@
+"""Configuration: pydantic models for the rig, the simulator, the protocol and the agents.
+
+Layers, later wins:
+
+1. the defaults written in these models -- they *are* the simulated rig, so
+   every command runs out of the box;
+2. one TOML file (``--config FILE``; without it the shipped
+   ``data/rigs/sim.toml``);
+3. command-line flags (``--seed``, ``--realtime``, ``--set section.key=value``, ...).
+
+An unknown key or a bad value is a :class:`ConfigError` whose message is one
+line naming the key and the file; the CLI prints it and exits with code 2.
+
+Configs are plain data: TOML in, JSON/TOML out.  Nothing here ever unpickles.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Any, ClassVar, Literal, Union
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+
+class ConfigError(ValueError):
+    """A config problem, already phrased as one line for the operator."""
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+
+
+PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+Fraction = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
+
+
+# ---------------------------------------------------------------------------
+# Rig: which driver serves each device, and its settings
+# ---------------------------------------------------------------------------
+
+
+class SimPressureCfg(Strict):
+    driver: Literal["sim"] = "sim"
+    stale_after_s: PositiveFloat = 0.25
+
+
+class BlePressureCfg(Strict):
+    """The instrumented bottle's nRF52840, streaming over BLE (bleak)."""
+
+    driver: Literal["ble"] = "ble"
+    address: str | None = Field(None, description="MAC address (Linux) or UUID (macOS)")
+    name: str | None = Field(None, description="advertised name, used when no address is given")
+    char_uuid: str = "0000c138-0000-1000-8000-00805f9b34fb"
+    payload_format: str = Field("<ff", description="struct format: pressure, temperature")
+    pressure_scale: PositiveFloat = Field(100.0, description="payload unit to Pa (mbar -> Pa = 100)")
+    scan_timeout_s: PositiveFloat = 10.0
+    connect_timeout_s: PositiveFloat = 20.0
+    reconnect_min_s: PositiveFloat = 0.5
+    reconnect_max_s: PositiveFloat = 10.0
+    stale_after_s: PositiveFloat = 0.25
+
+    @model_validator(mode="after")
+    def _address_or_name(self) -> "BlePressureCfg":
+        if not self.address and not self.name:
+            raise ValueError("give the bottle's BLE 'address' or its advertised 'name'")
+        return self
+
+
+class SimScaleCfg(Strict):
+    driver: Literal["sim"] = "sim"
+    stale_after_s: PositiveFloat = 1.5
+
+
+class KernScaleCfg(Strict):
+    """Kern PCB over RS-232 (pyserial)."""
+
+    driver: Literal["kern"] = "kern"
+    port: str = "/dev/ttyUSB1"
+    baud: Literal[1200, 2400, 4800, 9600, 19200] = 9600
+    mode: Literal["continuous", "polled"] = "continuous"
+    poll_hz: PositiveFloat = 4.0
+    stale_after_s: PositiveFloat = 1.5
+
+
+class SimTactileCfg(Strict):
+    driver: Literal["sim"] = "sim"
+    stale_after_s: PositiveFloat = 0.25
+
+
+class MagTouchCfg(Strict):
+    """The magnetic 2x2 fingertip, read by an Arduino over USB serial."""
+
+    driver: Literal["magtouch"] = "magtouch"
+    port: str = "/dev/ttyACM0"
+    baud: int = 115200
+    calibration: str | None = Field(None, description="npz/json calibration file (never a pickle)")
+    baseline_samples: int = Field(100, ge=1)
+    taxel_order: list[int] = [3, 2, 0, 1]
+    stale_after_s: PositiveFloat = 0.25
+
+
+class SimCameraCfg(Strict):
+    driver: Literal["sim"] = "sim"
+    height: int = Field(72, ge=16, le=1080)
+    width: int = Field(96, ge=16, le=1920)
+    fps: PositiveFloat = 30.0
+    stale_after_s: PositiveFloat = 0.25
+
+
+class RealSenseCfg(Strict):
+    """Intel RealSense D435 wrist camera (pyrealsense2): a native mode, cropped and resized."""
+
+    driver: Literal["realsense"] = "realsense"
+    serial: str | None = None
+    capture_width: int = 640
+    capture_height: int = 480
+    fps: int = 30
+    height: int = Field(72, ge=16, le=1080)
+    width: int = Field(96, ge=16, le=1920)
+    stale_after_s: PositiveFloat = 0.25
+
+
+class NoCameraCfg(Strict):
+    """No camera: episodes carry no images (faster simulation, scoring-only datasets)."""
+
+    driver: Literal["none"] = "none"
+
+
+class SimGripperCfg(Strict):
+    driver: Literal["sim"] = "sim"
+    stale_after_s: PositiveFloat = 0.25
+
+
+class SchunkCfg(Strict):
+    """Schunk EGK 40 over Modbus RTU (pymodbus)."""
+
+    driver: Literal["schunk"] = "schunk"
+    port: str = "/dev/ttyUSB0"
+    baud: int = 115200
+    parity: Literal["N", "E", "O"] = "E"
+    stopbits: Literal[1, 2] = 1
+    slave: int = Field(12, ge=1, le=247)
+    timeout_s: PositiveFloat = 0.05
+    keepalive_s: PositiveFloat = 0.05
+    stale_after_s: PositiveFloat = 0.25
+
+
+class SimArmCfg(Strict):
+    driver: Literal["sim"] = "sim"
+
+
+class UR3Cfg(Strict):
+    """UR3 over ur-rtde, run in a child process."""
+
+    driver: Literal["ur3"] = "ur3"
+    host: str = "192.168.1.10"
+    speed: PositiveFloat = 0.25
+    acceleration: PositiveFloat = 1.2
+    call_timeout_s: PositiveFloat = 30.0
+    poses: dict[str, list[float]] = Field(
+        default_factory=lambda: {
+            "holder": [0.30, -0.20, 0.25, 0.0, 3.1416, 0.0],
+            "grasp": [0.30, -0.20, 0.12, 0.0, 3.1416, 0.0],
+            "above_scale": [0.30, 0.10, 0.35, 0.0, 3.1416, 0.0],
+            "inverted": [0.30, 0.10, 0.35, 3.1416, 0.0, 0.0],
+            "upright": [0.30, 0.10, 0.35, 0.0, 3.1416, 0.0],
+        },
+        description="TCP poses [x, y, z, rx, ry, rz] (m, rotation vector)",
+    )
+
+    @field_validator("poses")
+    @classmethod
+    def _six(cls, v: dict[str, list[float]]) -> dict[str, list[float]]:
+        for name, pose in v.items():
+            if len(pose) != 6 or not all(math.isfinite(x) for x in pose):
+                raise ValueError(f"pose {name!r} must be 6 finite numbers [x, y, z, rx, ry, rz]")
+        return v
+
+
+class SimTriggerCfg(Strict):
+    driver: Literal["sim"] = "sim"
+
+
+class NoTriggerCfg(Strict):
+    driver: Literal["none"] = "none"
+
+
+class GelloTriggerCfg(Strict):
+    """The Gello arm's trigger: one Dynamixel servo, protocol 2.0."""
+
+    driver: Literal["gello"] = "gello"
+    port: str = "/dev/ttyUSB2"
+    baud: int = 57600
+    servo_id: int = Field(7, ge=0, le=252)
+    open_deg: float = 20.0
+    closed_deg: float = -22.0
+    poll_hz: PositiveFloat = 200.0
+    stale_after_s: PositiveFloat = 0.25
+
+
+def _union(*types: type) -> Any:
+    return Annotated[Union[types], Field(discriminator="driver")]  # type: ignore[valid-type]
+
+
+class RigConfig(Strict):
+    name: str = "sim"
+    clock: Literal["auto", "virtual", "realtime"] = Field(
+        "auto", description="auto: virtual when every device is simulated, else real time"
+    )
+    pressure: _union(SimPressureCfg, BlePressureCfg) = SimPressureCfg()
+    scale: _union(SimScaleCfg, KernScaleCfg) = SimScaleCfg()
+    tactile: _union(SimTactileCfg, MagTouchCfg) = SimTactileCfg()
+    camera: _union(SimCameraCfg, RealSenseCfg, NoCameraCfg) = SimCameraCfg()
+    gripper: _union(SimGripperCfg, SchunkCfg) = SimGripperCfg()
+    arm: _union(SimArmCfg, UR3Cfg) = SimArmCfg()
+    trigger: _union(SimTriggerCfg, GelloTriggerCfg, NoTriggerCfg) = SimTriggerCfg()
+    refill: Literal["auto", "prompt"] = Field(
+        "auto", description="auto: the simulator refills the bottle; prompt: ask the operator"
+    )
+
+    DEVICE_FIELDS: ClassVar[tuple[str, ...]] = ("pressure", "scale", "tactile", "camera", "gripper", "arm", "trigger")
+
+    def drivers(self) -> dict[str, str]:
+        return {k: getattr(self, k).driver for k in self.DEVICE_FIELDS}
+
+    @property
+    def all_sim(self) -> bool:
+        return all(d in ("sim", "none") for d in self.drivers().values())
+
+    @property
+    def realtime(self) -> bool:
+        if self.clock == "auto":
+            return not self.all_sim
+        if self.clock == "virtual" and not self.all_sim:
+            raise ConfigError(
+                "rig.clock = 'virtual' needs every device simulated; real drivers: "
+                + ", ".join(k for k, d in self.drivers().items() if d not in ("sim", "none"))
+            )
+        return self.clock == "realtime"
+
+
+# ---------------------------------------------------------------------------
+# Simulator: the bottle, the liquid, the devices
+# ---------------------------------------------------------------------------
+
+
+class LiquidCfg(Strict):
+    """A yield-stress, shear-thinning liquid (Herschel-Bulkley)."""
+
+    name: str = "water + 2 wt% xanthan gum"
+    density_g_ml: PositiveFloat = 1.0
+    yield_stress_pa: NonNegFloat = 20.0
+    consistency_pa_sn: PositiveFloat = 3.0       # K in tau = tau_y + K * rate^n
+    flow_index: Annotated[float, Field(gt=0, le=1)] = 0.5
+    surface_tension_n_m: NonNegFloat = 0.07
+
+
+class OrificeCfg(Strict):
+    """The bottle's opening: a short nozzle with no valve."""
+
+    diameter_mm: PositiveFloat = 2.4
+    length_mm: PositiveFloat = 6.0
+    discharge_coeff: Fraction = 0.8
+
+
+class DisturbanceCfg(Strict):
+    resistance_sigma: NonNegFloat = Field(0.05, description="log-sd of the flow-resistance fluctuation")
+    resistance_tau_s: PositiveFloat = 2.0
+    bubble_rate_hz: NonNegFloat = Field(0.03, description="air pockets passing the opening")
+    bubble_duration_s: PositiveFloat = 0.15
+    bubble_gain: PositiveFloat = Field(2.5, description="conductance multiplier while a bubble passes")
+    air_ingress_pa: PositiveFloat = Field(250.0, description="under-pressure at which air is sucked in")
+    atmosphere_drift_pa: NonNegFloat = Field(30.0, description="slow weather drift of atmospheric pressure")
+
+
+class BottleCfg(Strict):
+    """One squeeze bottle and its filling.  A preset names a complete set."""
+
+    preset: str = "condiment-xanthan"
+    diameter_mm: PositiveFloat = 64.0
+    volume_ml: PositiveFloat = 350.0
+    squeeze_length_mm: PositiveFloat = Field(90.0, description="effective length of wall the fingers deform")
+    squeeze_exponent: Annotated[float, Field(ge=1, le=3)] = Field(2.0, description="p in V_sq ~ (d + d0)^p")
+    squeeze_offset_mm: NonNegFloat = Field(4.0, description="d0: the wall's initial give")
+    wall_compliance_ml_kpa: NonNegFloat = Field(2.0, description="volume the walls give per kPa inside")
+    wall_stiffness_n_mm: PositiveFloat = Field(0.35, description="contact force per mm of squeeze (walls)")
+    fill_g: PositiveFloat = 230.0
+    fill_jitter_g: NonNegFloat = 5.0
+    residual_g: NonNegFloat = Field(10.0, description="liquid that clings to the walls and never leaves")
+    empty_mass_g: PositiveFloat = 38.0
+    settle_tau_s: PositiveFloat = Field(0.9, description="liquid running down to the cap after inversion")
+    equalise_tau_s: PositiveFloat = Field(0.15, description="air exchange through the opening when upright")
+    drop_height_m: PositiveFloat = Field(0.18, description="opening above the scale pan")
+    liquid: LiquidCfg = LiquidCfg()
+    orifice: OrificeCfg = OrificeCfg()
+    disturbances: DisturbanceCfg = DisturbanceCfg()
+
+
+class SimPressureDevCfg(Strict):
+    """MS5803-14BA behind an nRF52840 BLE link."""
+
+    rate_hz: PositiveFloat = 50.0
+    rate_jitter: Fraction = 0.05
+    latency_s: NonNegFloat = 0.015
+    latency_jitter_s: NonNegFloat = 0.005
+    noise_pa: NonNegFloat = 13.0
+    quantum_pa: NonNegFloat = Field(10.0, description="0.1 mbar output resolution")
+    drop_prob: Fraction = 0.005
+    offset_pa: float = Field(0.0, description="sensor offset (cancels in P - P_rest)")
+
+
+class SimScaleDevCfg(Strict):
+    rate_min_hz: PositiveFloat = 3.0
+    rate_max_hz: PositiveFloat = 4.0
+    quantum_g: PositiveFloat = 0.1
+    settle_tau_s: PositiveFloat = 0.25
+    noise_g: NonNegFloat = 0.02
+    latency_s: NonNegFloat = 0.02
+    unstable_rate_g_s: PositiveFloat = Field(0.3, description="weight change above which readings are unstable")
+
+
+class SimGripperDevCfg(Strict):
+    resolution_mm: PositiveFloat = 0.01
+    max_speed_mm_s: PositiveFloat = 55.0
+    latency_s: NonNegFloat = 0.012
+    tau_s: PositiveFloat = Field(0.03, description="position loop lag")
+    min_width_mm: NonNegFloat = 0.0
+    max_width_mm: PositiveFloat = 82.9
+    rate_hz: PositiveFloat = 20.0
+
+
+class SimTactileDevCfg(Strict):
+    rate_hz: PositiveFloat = 60.0
+    noise_n: NonNegFloat = 0.015
+    drift_n_sqrt_s: NonNegFloat = 0.003
+    pad_area_mm2: PositiveFloat = 144.0
+    latency_s: NonNegFloat = 0.01
+
+
+class SimArmDevCfg(Strict):
+    grasp_s: PositiveFloat = 3.0
+    lift_s: PositiveFloat = 2.0
+    turn_s: PositiveFloat = 2.0
+    place_s: PositiveFloat = 3.0
+    jitter: Fraction = 0.05
+
+
+class SimCameraDevCfg(Strict):
+    latency_s: NonNegFloat = 0.03
+    noise: NonNegFloat = Field(3.0, description="pixel noise, 8-bit levels")
+    brightness_jitter: Fraction = 0.06
+
+
+class SimDevicesCfg(Strict):
+    pressure: SimPressureDevCfg = SimPressureDevCfg()
+    scale: SimScaleDevCfg = SimScaleDevCfg()
+    gripper: SimGripperDevCfg = SimGripperDevCfg()
+    tactile: SimTactileDevCfg = SimTactileDevCfg()
+    arm: SimArmDevCfg = SimArmDevCfg()
+    camera: SimCameraDevCfg = SimCameraDevCfg()
+
+
+class SimConfig(Strict):
+    atmosphere_pa: PositiveFloat = 101325.0
+    dt_max_s: Annotated[float, Field(gt=0, le=0.05)] = 0.004
+    bottle: BottleCfg = BottleCfg()
+    devices: SimDevicesCfg = SimDevicesCfg()
+
+
+# ---------------------------------------------------------------------------
+# Protocol, safety, agents, episodes
+# ---------------------------------------------------------------------------
+
+
+class ProtocolCfg(Strict):
+    rate_hz: PositiveFloat = 15.0
+    squeeze_speed_mm_s: PositiveFloat = 5.0
+    s_max_g: PositiveFloat = 25.0
+    max_duration_s: PositiveFloat = 60.0
+    p_init: Literal["random", "rest"] = Field(
+        "random", description="random: uniform in p_init_window_pa around P_rest; rest: start from P_rest"
+    )
+    p_init_window_pa: tuple[float, float] = (-2500.0, 2500.0)
+    grasp_width_mm: PositiveFloat = Field(66.0, description="loose grasp of the bottle")
+    open_width_mm: PositiveFloat = Field(80.0, description="open, to take or leave the bottle")
+    settle_s: NonNegFloat = Field(3.0, description="wait after inverting before reading P_rest")
+    average_s: PositiveFloat = Field(0.5, description="averaging window for P_rest and P_upright")
+    equalise_s: NonNegFloat = Field(1.5, description="upright wait for the air to equalise")
+    empty_threshold_pa: PositiveFloat = Field(40.0, description="inverted - upright below this: empty")
+    record_squeeze: bool = Field(True, description="record the squeeze to P_init (negative /time)")
+
+    @field_validator("p_init_window_pa")
+    @classmethod
+    def _window(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not v[0] <= v[1]:
+            raise ValueError("p_init_window_pa must be [low, high] with low <= high")
+        return v
+
+
+class SafetyCfg(Strict):
+    """Limits that hold whatever the agent says (enforced in the gripper layer)."""
+
+    w_min_mm: PositiveFloat = Field(20.0, description="minimum opening W_min; also a stop condition")
+    max_step_mm: PositiveFloat = Field(0.6, description="largest move per control cycle")
+    max_speed_mm_s: PositiveFloat = 20.0
+
+
+class PIConfig(Strict):
+    """u[k] = Kp e[k] + I[k],  I[k] = alpha I[k-1] + Ki Ts e[k],  e = P - setpoint (Pa),
+    u = change of opening (mm): positive opens."""
+
+    kp_mm_pa: float = 1.6e-4
+    ki_mm_pa_s: float = 6.0e-4
+    alpha: Fraction = 0.97
+    setpoint_offset_pa: float = 1200.0
+
+
+class ConstantConfig(Strict):
+    speed_mm_s: float = Field(0.6, description="closing speed, mm/s")
+    p_init: Literal["random", "rest"] = Field("rest", description="constant squeezing starts from rest")
+
+
+class AgentsCfg(Strict):
+    pi: PIConfig = PIConfig()
+    constant: ConstantConfig = ConstantConfig()
+
+
+class EpisodesCfg(Strict):
+    image_compression: Literal["none", "lzf", "gzip"] = "lzf"
+    flush_every: int = Field(15, ge=1, description="records buffered before a write")
+
+
+class Config(Strict):
+    seed: int = 0
+    rig: RigConfig = RigConfig()
+    sim: SimConfig = SimConfig()
+    protocol: ProtocolCfg = ProtocolCfg()
+    safety: SafetyCfg = SafetyCfg()
+    agents: AgentsCfg = AgentsCfg()
+    episodes: EpisodesCfg = EpisodesCfg()
+
+    def to_json(self) -> str:
+        return self.model_dump_json()
+
+    def to_toml(self) -> str:
+        return dump_toml(self.model_dump(mode="json"))
+
+
+# ---------------------------------------------------------------------------
+# Loading
+# ---------------------------------------------------------------------------
+
+
+def default_rig_path() -> Path:
+    return Path(str(resources.files("squeezelab.data") / "rigs" / "sim.toml"))
+
+
+def shipped_rig(name: str) -> Path:
+    return Path(str(resources.files("squeezelab.data") / "rigs" / f"{name}.toml"))
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file") from None
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read config file ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text (UTF-8) file") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+
+
+def _bottle_preset(name: str) -> dict[str, Any] | None:
+    p = resources.files("squeezelab.data") / "bottles" / f"{name}.toml"
+    if not p.is_file():
+        return None
+    return tomllib.loads(p.read_text(encoding="utf-8"))
+
+
+def bottle_presets() -> list[str]:
+    d = resources.files("squeezelab.data") / "bottles"
+    return sorted(p.name[:-5] for p in d.iterdir() if p.name.endswith(".toml"))
+
+
+def deep_merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in top.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def _set_dotted(d: dict[str, Any], dotted: str, value: Any) -> None:
+    keys = dotted.split(".")
+    for k in keys[:-1]:
+        nxt = d.setdefault(k, {})
+        if not isinstance(nxt, dict):
+            raise ConfigError(f"--set {dotted}: {k!r} is not a section")
+        d = nxt
+    d[keys[-1]] = value
+
+
+def parse_set(item: str) -> tuple[str, Any]:
+    """``section.key=value`` with ``value`` a TOML literal (bare words are strings)."""
+    if "=" not in item:
+        raise ConfigError(f"--set {item!r}: expected section.key=value")
+    key, raw = item.split("=", 1)
+    key, raw = key.strip(), raw.strip()
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key, value
+
+
+def _format_error(err: ValidationError, source: str) -> str:
+    first = err.errors()[0]
+    loc = ".".join(str(p) for p in first["loc"] if not (isinstance(p, str) and p in _DRIVER_TAGS))
+    if first["type"] == "extra_forbidden":
+        msg = f"unknown key '{loc}'"
+    elif first["type"] == "union_tag_invalid":
+        ctx = first.get("ctx", {})
+        msg = f"{loc}: unknown driver {ctx.get('tag')!r} (expected one of {ctx.get('expected_tags')})"
+    else:
+        got = first.get("input")
+        shown = "" if isinstance(got, dict) else f" (got {got!r})"
+        msg = f"{loc}: {first['msg']}{shown}"
+    more = len(err.errors()) - 1
+    return f"{source}: {msg}" + (f" [and {more} more]" if more else "")
+
+
+_DRIVER_TAGS = {"none", "sim", "ble", "kern", "magtouch", "realsense", "schunk", "ur3", "gello"}
+
+
+def load_config(
+    path: str | Path | None = None,
+    overrides: dict[str, Any] | None = None,
+    sets: list[str] | None = None,
+) -> Config:
+    """Load the effective config: defaults <- TOML file <- overrides <- ``--set`` items."""
+    p = Path(path) if path is not None else default_rig_path()
+    data = _read_toml(p)
+    source = str(p)
+    # A bottle preset supplies the whole [sim.bottle] table; keys in the file win.
+    bottle = data.get("sim", {}).get("bottle", {}) if isinstance(data.get("sim"), dict) else {}
+    if isinstance(bottle, dict) and "preset" in bottle:
+        preset = _bottle_preset(str(bottle["preset"]))
+        if preset is None:
+            raise ConfigError(
+                f"{source}: sim.bottle.preset: unknown preset {bottle['preset']!r} "
+                f"(known: {', '.join(bottle_presets())})"
+            )
+        data["sim"]["bottle"] = deep_merge(preset, bottle)
+    try:
+        cfg = Config.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(_format_error(e, source)) from None
+    extra: dict[str, Any] = {}
+    for dotted, value in (overrides or {}).items():
+        if value is not None:
+            _set_dotted(extra, dotted, value)
+    for item in sets or []:
+        k, v = parse_set(item)
+        _set_dotted(extra, k, v)
+    if extra:
+        merged = deep_merge(cfg.model_dump(), extra)
+        try:
+            cfg = Config.model_validate(merged)
+        except ValidationError as e:
+            raise ConfigError(_format_error(e, "command line")) from None
+    try:
+        cfg.rig.realtime  # noqa: B018 - validates the clock choice
+    except ConfigError as e:
+        raise ConfigError(f"{source}: {e}") from None
+    return cfg
+
+
+def config_from_json(text: str) -> Config:
+    """Rebuild a config saved in an episode or checkpoint (plain JSON, never a pickle)."""
+    data = json.loads(text)
+    return Config.model_validate(data)
+
+
+# ---------------------------------------------------------------------------
+# A small TOML writer for `config show` (tomllib only reads)
+# ---------------------------------------------------------------------------
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        if isinstance(v, float) and not math.isfinite(v):
+            return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf")
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    raise TypeError(f"cannot write {type(v).__name__} as TOML")
+
+
+def _toml_key(k: str) -> str:
+    return k if k.replace("_", "").replace("-", "").isalnum() else json.dumps(k)
+
+
+def dump_toml(data: dict[str, Any], prefix: str = "") -> str:
+    lines: list[str] = []
+    tables: list[tuple[str, dict]] = []
+    for k, v in data.items():
+        if v is None:
+            continue
+        if isinstance(v, dict):
+            tables.append((k, v))
+        else:
+            lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
+    out = "\n".join(lines)
+    for k, v in tables:
+        name = f"{prefix}.{_toml_key(k)}" if prefix else _toml_key(k)
+        body = dump_toml(v, name)
+        scalars = any(not isinstance(x, dict) for x in v.values() if x is not None)
+        head = f"[{name}]\n" if scalars or not v else ""
+        out += ("\n\n" if out else "") + head + body
+    return out.strip("\n") + "\n" if prefix == "" else out

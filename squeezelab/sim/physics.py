@@ -1,0 +1,434 @@
+"""The physical model of the instrumented squeeze bottle.
+
+Everything here is plain arithmetic on floats: the model is stepped a few
+hundred times per simulated second, so it avoids numpy in the inner loop.
+
+The model
+---------
+*Bottle.*  A cylinder of inner diameter ``D`` and volume ``V0`` with a flip-top
+cap holding the pressure sensor and a small opening with no valve.  The
+fingers squeeze it across; at a squeeze depth ``d = D - w`` (``w`` the gripper
+opening) the enclosed volume falls by
+
+    V_sq(d) = pi/4 * L * D^2 * [((d + d0) / D)^p - (d0 / D)^p]
+
+-- for ``p = 2, d0 = 0`` exactly the area lost when a circle of fixed
+perimeter is pressed into a stadium of height ``w``, times the length ``L`` of
+wall the fingers deform.  The walls also give with the pressure inside
+(compliance ``C_w``): ``V = V0 - V_sq - V_hand + C_w (P - P_atm)``.
+
+*Air.*  The headspace obeys the gas law at constant temperature,
+``P * V_air = A`` with ``A`` the amount of air (Pa * mL).  Given ``A``, the liquid
+volume and the squeeze, the pressure is the positive root of a quadratic.
+
+*Liquid.*  Water with 2 wt% xanthan gum: a Herschel-Bulkley fluid
+(yield stress ``tau_y``, consistency ``K``, flow index ``n < 1``).  Through the
+nozzle (diameter ``d_o``, length ``L_o``) the pressure needed for a flow ``Q`` is
+
+    dP(Q) = 4 gamma / d_o                             (meniscus at the tip)
+          + (2 L_o / R) * (tau_y + K * gdot_w(Q)^n)     (wall shear in the nozzle)
+          + rho/2 * (Q / (C_d * A_o))^2                 (jet inertia)
+
+with ``gdot_w = Q (3n + 1) / (pi n R^3)``.  Below the yield pressure
+``dP(0+)`` nothing flows.  The driving pressure is the pressure at the opening
+above atmospheric: the air pressure plus the hydrostatic head of the liquid
+column, which falls as the bottle empties.
+
+*Orientation.*  Inverted, the liquid runs down to the cap (time constant
+``settle_tau``) and seals the opening: the air is trapped and only liquid can
+leave.  A freshly inverted bottle drips until the pressure at the opening
+falls to the yield pressure -- so the resting pressure ``P_rest`` sits at the
+yield pressure whatever the fill level, and a setpoint relative to it asks for
+the same flow from a full and a nearly empty bottle.  Upright, the opening is
+in the air and the headspace equalises with the atmosphere (``equalise_tau``);
+releasing the squeeze then draws air in.  Turned upright with liquid left, the
+sensor reads the atmosphere; inverted, atmosphere plus the head -- the
+empty-bottle check.
+
+*Disturbances.*  A slow log-normal fluctuation of the nozzle's conductance
+(Ornstein-Uhlenbeck), occasional air pockets that pass the opening (air leaves
+instead of liquid for a moment: a pressure dip and a spurt), air sucked in as
+bubbles when the opening sees more than ``air_ingress`` under-pressure, and a
+slow weather drift of the atmosphere.
+
+*Stream and scale.*  What leaves the nozzle falls ``drop_height`` onto the
+scale pan (``sqrt(2 h / g)`` later) and presses on it with its momentum.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from squeezelab.config import BottleCfg, SimConfig
+
+G = 9.81
+
+
+def smoothstep(x: float) -> float:
+    if x <= 0.0:
+        return 0.0
+    if x >= 1.0:
+        return 1.0
+    return x * x * (3.0 - 2.0 * x)
+
+
+class FlowLaw:
+    """Steady flow (mL/s) of the liquid through the nozzle for a driving pressure (Pa).
+
+    ``dP(Q)`` is monotonic, so it is tabulated once and inverted by linear
+    interpolation on a uniform pressure grid.
+    """
+
+    def __init__(self, bottle: BottleCfg, p_max: float = 40_000.0, step: float = 2.0) -> None:
+        liq, ori = bottle.liquid, bottle.orifice
+        r = ori.diameter_mm / 2000.0               # m
+        length = ori.length_mm / 1000.0
+        area = math.pi * r * r
+        n, k, tau_y = liq.flow_index, liq.consistency_pa_sn, liq.yield_stress_pa
+        rho = liq.density_g_ml * 1000.0            # kg/m^3
+        self.p_meniscus = 4.0 * liq.surface_tension_n_m / (2.0 * r)
+        self.p_yield_shear = 2.0 * length / r * tau_y
+        self.p_threshold = self.p_meniscus + self.p_yield_shear
+
+        def dp_of_q(q: np.ndarray) -> np.ndarray:
+            gdot = q * (3 * n + 1) / (math.pi * n * r**3)
+            visc = 2.0 * length / r * (tau_y + k * gdot**n)
+            inert = 0.5 * rho * (q / (ori.discharge_coeff * area)) ** 2
+            return self.p_meniscus + visc + inert
+
+        q = np.concatenate([[0.0], np.logspace(-14, -3, 6000)])   # m^3/s
+        dp = dp_of_q(q)
+        dp[0] = self.p_threshold
+        self.step = step
+        grid = np.arange(0.0, p_max + step, step)
+        qml = np.interp(grid, dp, q * 1e6, left=0.0)               # mL/s
+        qml[grid <= self.p_threshold] = 0.0
+        self._table = qml.tolist()
+        self._n = len(self._table) - 1
+        self._dp_of_q = dp_of_q
+
+    def __call__(self, dp: float) -> float:
+        if dp <= self.p_threshold:
+            return 0.0
+        x = dp / self.step
+        i = int(x)
+        if i >= self._n:
+            return self._table[-1]
+        f = x - i
+        t = self._table
+        return t[i] + (t[i + 1] - t[i]) * f
+
+    def pressure_for(self, q_ml_s: float) -> float:
+        """Driving pressure (Pa) that gives ``q_ml_s`` (for calibration and docs)."""
+        return float(self._dp_of_q(np.array([q_ml_s * 1e-6]))[0])
+
+
+@dataclass
+class GripperMotion:
+    """The simulated gripper's actual opening (its firmware's position loop)."""
+
+    width: float
+    target: float
+    speed: float
+    max_speed: float
+    tau: float
+    w_lo: float
+    w_hi: float
+
+    def step(self, dt: float) -> None:
+        err = self.target - self.width
+        if err == 0.0:
+            return
+        v = min(self.speed, self.max_speed)
+        # Rate-limited first-order tracking: fast far away, smooth at the end.
+        move = err * min(1.0, dt / self.tau) if self.tau > 0 else err
+        lim = v * dt
+        if move > lim:
+            move = lim
+        elif move < -lim:
+            move = -lim
+        w = self.width + move
+        self.width = self.w_lo if w < self.w_lo else (self.w_hi if w > self.w_hi else w)
+        if abs(self.target - self.width) < 1e-4:
+            self.width = self.target
+
+
+class BottleWorld:
+    """State and time integration of the bottle, its liquid, the gripper and the scale pan."""
+
+    def __init__(self, cfg: SimConfig, rng: np.random.Generator, t0: float = 0.0) -> None:
+        self.cfg = cfg
+        b = cfg.bottle
+        self.b = b
+        self.rng = rng
+        self.flow_law = FlowLaw(b)
+        self.t = t0
+        self.dt_max = cfg.dt_max_s
+        self.rho = b.liquid.density_g_ml
+        self.area_mm2 = math.pi * (b.diameter_mm / 2) ** 2
+        self.fall_s = math.sqrt(2 * b.drop_height_m / G)
+        self.impact_v = math.sqrt(2 * G * b.drop_height_m)
+        self._sq_c = math.pi / 4 * b.squeeze_length_mm * b.diameter_mm**2 / 1000.0   # mL
+        self._sq_p = b.squeeze_exponent
+        self._sq_d0 = b.squeeze_offset_mm / b.diameter_mm
+        self._sq_base = self._sq_d0**self._sq_p
+        self._a = b.wall_compliance_ml_kpa / 1000.0     # mL / Pa
+
+        gcfg = cfg.devices.gripper
+        self.gripper = GripperMotion(
+            width=gcfg.max_width_mm, target=gcfg.max_width_mm, speed=gcfg.max_speed_mm_s,
+            max_speed=gcfg.max_speed_mm_s, tau=gcfg.tau_s, w_lo=gcfg.min_width_mm, w_hi=gcfg.max_width_mm,
+        )
+        self._pending_cmds: deque[tuple[float, float, float]] = deque()
+
+        # Inputs other than the gripper
+        self.hand_ml = 0.0               # volume squeezed by a hand (manual trials)
+        self.external_width: float | None = None   # opening from a real gripper, when mixed
+        self.orient = 0.0                # 0 upright .. 1 inverted
+        self._turn: tuple[float, float, float, float] | None = None   # t0, t1, s0, s1
+
+        # Random streams (drawn in blocks: cheap and deterministic)
+        self._normals: list[float] = []
+        self._uniforms: list[float] = []
+
+        self.p_atm0 = cfg.atmosphere_pa
+        self.p_atm = cfg.atmosphere_pa
+        self._atm_x = 0.0
+        self._log_g = 0.0
+        self.bubble_until = -1.0
+        self.bubbles = 0
+        self.ingress_ml = 0.0
+
+        self.falling: deque[tuple[float, float]] = deque()
+        self.pan_g = 0.0
+        self.impact_g = 0.0
+        self.dispensed_g = 0.0           # total that left the nozzle (for mass balance)
+        self.bottle_index = 0
+        self.fill(new_bottle=True)
+
+    # ------------------------------------------------------------------ random
+    def _normal(self) -> float:
+        if not self._normals:
+            self._normals = self.rng.standard_normal(4096).tolist()
+        return self._normals.pop()
+
+    def _uniform(self) -> float:
+        if not self._uniforms:
+            self._uniforms = self.rng.random(4096).tolist()
+        return self._uniforms.pop()
+
+    # ------------------------------------------------------------------ bottle life
+    def fill(self, new_bottle: bool = False) -> None:
+        """(Re)fill the bottle, upright, at atmospheric pressure."""
+        b = self.b
+        jitter = b.fill_jitter_g * (2 * self._uniform() - 1)
+        self.liquid_ml = (b.fill_g + jitter) / self.rho
+        self.settle = 0.0
+        v_air = self._free_volume(0.0) - 0.0
+        self.air = self.p_atm * max(v_air, 1.0)
+        if not new_bottle:
+            self.bottle_index += 1
+        self._update_state(0.0)
+
+    @property
+    def liquid_g(self) -> float:
+        return self.liquid_ml * self.rho
+
+    @property
+    def free_liquid_ml(self) -> float:
+        return max(0.0, self.liquid_ml - self.b.residual_g / self.rho)
+
+    # ------------------------------------------------------------------ inputs
+    def command_gripper(self, t_apply: float, width: float, speed: float) -> None:
+        self._pending_cmds.append((t_apply, width, speed))
+
+    def turn(self, t0: float, duration: float, inverted: bool) -> None:
+        """Start turning the bottle (the arm's move); smooth over ``duration``."""
+        s1 = 1.0 if inverted else 0.0
+        if duration <= 0:
+            self.orient = s1
+            self._turn = None
+        else:
+            self._turn = (t0, t0 + duration, self.orient, s1)
+
+    def tare_pan(self) -> None:
+        """The scale's zero is its own business; the pan keeps its mass."""
+
+    # ------------------------------------------------------------------ geometry
+    @property
+    def opening(self) -> float:
+        return self.gripper.width if self.external_width is None else self.external_width
+
+    @property
+    def held(self) -> bool:
+        """The bottle is in the fingers (a loose grasp or tighter)."""
+        return self.opening <= self.b.diameter_mm + 3.0
+
+    def squeeze_depth(self) -> float:
+        w = self.gripper.width if self.external_width is None else self.external_width
+        d = self.b.diameter_mm - w
+        return d if d > 0.0 else 0.0
+
+    def squeeze_volume(self, d: float) -> float:
+        if d <= 0.0:
+            return 0.0
+        x = d / self.b.diameter_mm + self._sq_d0
+        return self._sq_c * (x**self._sq_p - self._sq_base)
+
+    def _free_volume(self, v_sq: float) -> float:
+        """Bottle volume at atmospheric pressure inside, minus the liquid (mL)."""
+        return self.b.volume_ml - v_sq - self.hand_ml - self.liquid_ml
+
+    def head_pa(self) -> float:
+        """Hydrostatic head of the liquid column over the cap (Pa)."""
+        s = self.orient
+        if s <= 0.5:
+            return 0.0
+        h_m = self.free_liquid_ml * 1000.0 / self.area_mm2 / 1000.0
+        return self.rho * 1000.0 * G * h_m * self.settle * (2.0 * s - 1.0)
+
+    def _solve_pressure(self, v_free: float) -> float:
+        a = self._a
+        amount = self.air
+        if a <= 0.0:
+            return amount / max(v_free, 1e-3)
+        bq = v_free - a * self.p_atm
+        disc = math.sqrt(bq * bq + 4.0 * a * amount)
+        if bq <= 0.0:
+            return (disc - bq) / (2.0 * a)
+        return 2.0 * amount / (bq + disc)
+
+    # ------------------------------------------------------------------ integration
+    def advance_to(self, t: float) -> None:
+        while self.t < t:
+            dt = t - self.t
+            if dt > self.dt_max:
+                dt = self.dt_max
+            self._step(dt)
+
+    def _step(self, dt: float) -> None:
+        t = self.t + dt
+        b = self.b
+        # Gripper: commands take effect after their latency.
+        cmds = self._pending_cmds
+        while cmds and cmds[0][0] <= t:
+            _, w, v = cmds.popleft()
+            self.gripper.target = w
+            self.gripper.speed = v
+        self.gripper.step(dt)
+
+        # Orientation (the arm turning the bottle)
+        if self._turn is not None:
+            t0, t1, s0, s1 = self._turn
+            f = smoothstep((t - t0) / (t1 - t0))
+            self.orient = s0 + (s1 - s0) * f
+            if t >= t1:
+                self.orient = s1
+                self._turn = None
+        inverted = self.orient > 0.5
+        free_liquid = self.free_liquid_ml
+        target = 1.0 if (inverted and free_liquid > 0.5) else 0.0
+        k = dt / b.settle_tau_s
+        self.settle += (target - self.settle) * (k if k < 1.0 else 1.0)
+
+        # Disturbances: flow resistance (OU on the log-conductance), atmosphere drift
+        dist = b.disturbances
+        if dist.resistance_sigma > 0:
+            th = dt / dist.resistance_tau_s
+            self._log_g += -self._log_g * th + dist.resistance_sigma * math.sqrt(2 * th) * self._normal()
+        if dist.atmosphere_drift_pa > 0:
+            th = dt / 600.0
+            self._atm_x += -self._atm_x * th + math.sqrt(2 * th) * self._normal()
+            self.p_atm = self.p_atm0 + dist.atmosphere_drift_pa * self._atm_x
+
+        self._update_state(dt)
+        self.t = t
+
+        # Fall onto the scale pan
+        fall = self.falling
+        landed = 0.0
+        while fall and fall[0][0] <= t:
+            landed += fall.popleft()[1]
+        self.pan_g += landed
+        # Momentum of the stream hitting the pan, in grams-force.
+        self.impact_g = (landed / dt) * self.impact_v / G if dt > 0 else 0.0
+
+    def _update_state(self, dt: float) -> None:
+        """Pressure from the state; then (if dt > 0) move liquid and air for dt."""
+        b = self.b
+        v_sq = self.squeeze_volume(self.squeeze_depth())
+        v_free = self._free_volume(v_sq)
+        p = self._solve_pressure(v_free)
+        head = self.head_pa()
+        self.v_air = v_free + self._a * (p - self.p_atm)
+        self.p_air = p
+        self.p_open = p + head
+        inverted = self.orient > 0.5
+        sealed = inverted and self.settle > 0.5 and self.free_liquid_ml > 0.5
+        self.sealed = sealed
+        dp = self.p_open - self.p_atm
+        q = 0.0
+        if sealed:
+            q = self.flow_law(dp)
+            if q > 0.0:
+                q *= math.exp(self._log_g)
+        self.flow_ml_s = q
+        if dt <= 0.0:
+            return
+        dist = b.disturbances
+        if sealed:
+            # Air pockets passing the opening: air leaves instead of liquid for a moment.
+            if q > 0.0 and dist.bubble_rate_hz > 0 and self._uniform() < dist.bubble_rate_hz * dt:
+                self.bubble_until = self.t + dist.bubble_duration_s * (0.5 + self._uniform())
+                self.bubbles += 1
+            if self.t < self.bubble_until and q > 0.0:
+                air_ml = q * dist.bubble_gain * dt
+                self.air -= p * min(air_ml, 0.5 * max(self.v_air, 0.0))
+                q *= 0.3
+                self.flow_ml_s = q
+            # Under-pressure at the opening sucks air in (gurgling).
+            if dp < -dist.air_ingress_pa:
+                deficit = -dist.air_ingress_pa - dp
+                d_air = deficit * (self.v_air + self._a * p) * min(1.0, dt / 0.05)
+                self.air += d_air
+                self.ingress_ml += d_air / max(p, 1.0)
+            out = q * dt
+            if out > 0.0:
+                out = min(out, self.free_liquid_ml)
+                self.liquid_ml -= out
+                g = out * self.rho
+                self.dispensed_g += g
+                self.falling.append((self.t + dt + self.fall_s, g))
+        else:
+            # Open to the air: the headspace equalises with the atmosphere.
+            k = dt / b.equalise_tau_s
+            target = self.p_atm * self.v_air
+            self.air += (target - self.air) * (k if k < 1.0 else 1.0)
+
+    # ------------------------------------------------------------------ outputs
+    @property
+    def sensor_pa(self) -> float:
+        """True absolute pressure at the sensor, near the opening."""
+        return self.p_open
+
+    def stream_flow_g_s(self) -> float:
+        return self.flow_ml_s * self.rho
+
+    def contact(self) -> tuple[float, float, float]:
+        """Normal force on one fingertip (N), shear along the bottle axis (N), contact width (mm)."""
+        d = self.squeeze_depth()
+        if d <= 0.0:
+            return 0.0, 0.0, 0.0
+        b = self.b
+        contact_w = min(12.0, math.pi * d / 2.0 + 2.0)
+        area_m2 = contact_w * 12.0 * 1e-6
+        normal = b.wall_stiffness_n_mm * d + max(0.0, self.p_air - self.p_atm) * area_m2 + 0.3
+        weight_n = (b.empty_mass_g + self.liquid_g) / 1000.0 * G
+        # Friction carries the weight, half per finger, along the bottle's axis.
+        axis = 1.0 - 2.0 * self.orient     # +1 upright, -1 inverted
+        shear = 0.5 * weight_n * axis
+        return normal, shear, contact_w
