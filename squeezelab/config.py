@@ -62,12 +62,34 @@ class BlePressureCfg(Strict):
     connect_timeout_s: PositiveFloat = 20.0
     reconnect_min_s: PositiveFloat = 0.5
     reconnect_max_s: PositiveFloat = 10.0
+    first_sample_timeout_s: PositiveFloat = Field(5.0, description="connected, but no notification: give up")
+    silent_reconnect_s: PositiveFloat = Field(3.0, description="no notification for this long: reconnect")
+    plausible_pa: tuple[float, float] = Field(
+        (1_000.0, 1_500_000.0), description="readings outside [low, high] Pa are dropped (MS5803-14BA: 0-14 bar)")
     stale_after_s: PositiveFloat = 0.25
+
+    @field_validator("payload_format")
+    @classmethod
+    def _payload_format(cls, v: str) -> str:
+        import struct
+
+        try:
+            n = len(struct.unpack(v, bytes(struct.calcsize(v))))
+        except struct.error as e:
+            raise ValueError(f"not a struct format ({e})") from None
+        if n not in (1, 2) or any(c in v for c in "sSpP?xc"):
+            raise ValueError("payload_format must unpack to 1 or 2 numbers: pressure[, temperature]")
+        return v
 
     @model_validator(mode="after")
     def _address_or_name(self) -> "BlePressureCfg":
         if not self.address and not self.name:
             raise ValueError("give the bottle's BLE 'address' or its advertised 'name'")
+        lo, hi = self.plausible_pa
+        if not lo < hi:
+            raise ValueError("plausible_pa must be [low, high] with low < high")
+        if self.reconnect_min_s > self.reconnect_max_s:
+            raise ValueError("reconnect_min_s must not exceed reconnect_max_s")
         return self
 
 
@@ -82,8 +104,11 @@ class KernScaleCfg(Strict):
     driver: Literal["kern"] = "kern"
     port: str = "/dev/ttyUSB1"
     baud: Literal[1200, 2400, 4800, 9600, 19200] = 9600
-    mode: Literal["continuous", "polled"] = "continuous"
-    poll_hz: PositiveFloat = 4.0
+    mode: Literal["continuous", "polled"] = Field(
+        "continuous", description="continuous: scale menu AU PC (it streams); polled: send 'w' at poll_hz")
+    poll_hz: Annotated[float, Field(gt=0, le=20)] = 4.0
+    answer_timeout_s: PositiveFloat = Field(3.0, description="connect: wait this long for a first reading")
+    tare_timeout_s: PositiveFloat = Field(5.0, description="tare: wait this long for a reading after 't'")
     stale_after_s: PositiveFloat = 1.5
 
 
@@ -98,10 +123,20 @@ class MagTouchCfg(Strict):
     driver: Literal["magtouch"] = "magtouch"
     port: str = "/dev/ttyACM0"
     baud: int = 115200
-    calibration: str | None = Field(None, description="npz/json calibration file (never a pickle)")
-    baseline_samples: int = Field(100, ge=1)
-    taxel_order: list[int] = [3, 2, 0, 1]
+    calibration: str | None = Field(None, description="npz/json calibration file (never a pickle); required")
+    baseline_samples: int = Field(100, ge=1, description="untouched frames averaged at start as the zero field")
+    baseline_timeout_s: PositiveFloat = Field(10.0, description="connect: wait this long for the baseline")
+    lsb_xy_ut: PositiveFloat = Field(0.150, description="MLX90393 x/y sensitivity (GAIN 7, RES 0), uT/LSB")
+    lsb_z_ut: PositiveFloat = Field(0.242, description="MLX90393 z sensitivity (GAIN 7, RES 0), uT/LSB")
+    taxel_order: list[int] = Field([3, 2, 0, 1], description="published taxel i = PCB taxel taxel_order[i]")
     stale_after_s: PositiveFloat = 0.25
+
+    @field_validator("taxel_order")
+    @classmethod
+    def _permutation(cls, v: list[int]) -> list[int]:
+        if sorted(v) != [0, 1, 2, 3]:
+            raise ValueError("taxel_order must be a permutation of [0, 1, 2, 3]")
+        return v
 
 
 class SimCameraCfg(Strict):
@@ -113,15 +148,21 @@ class SimCameraCfg(Strict):
 
 
 class RealSenseCfg(Strict):
-    """Intel RealSense D435 wrist camera (pyrealsense2): a native mode, cropped and resized."""
+    """Intel RealSense D435 wrist camera (pyrealsense2): a native colour mode,
+    centre-cropped to the policy's aspect ratio and resized to (height, width)."""
 
     driver: Literal["realsense"] = "realsense"
-    serial: str | None = None
-    capture_width: int = 640
-    capture_height: int = 480
-    fps: int = 30
+    serial: str | None = Field(None, description="pick one camera by serial number (default: the first found)")
+    capture_width: int = Field(640, ge=16, description="a native colour mode, e.g. 640x480, 848x480, 1280x720")
+    capture_height: int = Field(480, ge=16)
+    fps: int = Field(30, ge=1, le=90)
+    format: Literal["rgb8", "bgr8"] = Field("rgb8", description="native pixel format asked of the camera; frames are RGB either way")
     height: int = Field(72, ge=16, le=1080)
     width: int = Field(96, ge=16, le=1920)
+    frame_timeout_s: PositiveFloat = Field(1.0, description="one wait of the reader thread for a frame")
+    connect_timeout_s: PositiveFloat = 10.0
+    playback_file: str | None = Field(None, description="replay a recording (.db3 or .bag) instead of a live camera")
+    playback_realtime: bool = Field(True, description="replay at the recorded pace (false: as fast as read)")
     stale_after_s: PositiveFloat = 0.25
 
 
@@ -137,16 +178,26 @@ class SimGripperCfg(Strict):
 
 
 class SchunkCfg(Strict):
-    """Schunk EGK 40 over Modbus RTU (pymodbus)."""
+    """Schunk EGK 40 over Modbus RTU (pymodbus).
+
+    ``port`` is a serial device or any pyserial URL, e.g. ``socket://HOST:PORT``
+    for an RS-485-to-Ethernet gateway (or the UR e-Series tool RS-485 URCap)."""
 
     driver: Literal["schunk"] = "schunk"
     port: str = "/dev/ttyUSB0"
     baud: int = 115200
-    parity: Literal["N", "E", "O"] = "E"
+    parity: Literal["N", "E", "O"] = Field("E", description="bkstools: 8E1; some SCHUNK firmware/ROS setups use N")
     stopbits: Literal[1, 2] = 1
     slave: int = Field(12, ge=1, le=247)
-    timeout_s: PositiveFloat = 0.05
-    keepalive_s: PositiveFloat = 0.05
+    timeout_s: PositiveFloat = Field(0.05, description="answer timeout of one Modbus request")
+    retries: int = Field(1, ge=0, le=5, description="repeats of a request that got no (valid) answer")
+    keepalive_s: float = Field(
+        0.04, gt=0, le=0.05, description="poll period of actual_pos; the module drops communication after ~50 ms of silence"
+    )
+    connect_timeout_s: PositiveFloat = 3.0
+    max_reacks: int = Field(
+        3, ge=0, description="automatic re-ACKs of a blocked/aborted move in a row before the gripper counts as faulted"
+    )
     stale_after_s: PositiveFloat = 0.25
 
 
@@ -159,9 +210,23 @@ class UR3Cfg(Strict):
 
     driver: Literal["ur3"] = "ur3"
     host: str = "192.168.1.10"
-    speed: PositiveFloat = 0.25
-    acceleration: PositiveFloat = 1.2
-    call_timeout_s: PositiveFloat = 30.0
+    speed: PositiveFloat = Field(0.25, description="moveL tool speed, m/s")
+    acceleration: PositiveFloat = Field(1.2, description="moveL tool acceleration, m/s^2")
+    joint_speed: PositiveFloat = Field(1.05, description="moveJ speed of the leading joint, rad/s")
+    joint_acceleration: PositiveFloat = Field(1.4, description="moveJ acceleration, rad/s^2")
+    stop_acceleration: PositiveFloat = Field(10.0, description="stopL/stopJ deceleration")
+    call_timeout_s: PositiveFloat = Field(30.0, description="the longest one whole move may take")
+    command_timeout_s: PositiveFloat = Field(5.0, description="the longest one ur_rtde call may block the arm process")
+    connect_timeout_s: PositiveFloat = Field(20.0, description="start of the arm process and the ur_rtde handshake")
+    heartbeat_timeout_s: PositiveFloat = Field(3.0, description="silence of an idle arm process before it counts as hung")
+    state_hz: PositiveFloat = Field(20.0, description="rate of state reports from the arm process")
+    position_tolerance_m: PositiveFloat = 0.002
+    rotation_tolerance_rad: PositiveFloat = 0.02
+    joint_tolerance_rad: PositiveFloat = 0.01
+    joint_poses: dict[str, list[float]] = Field(
+        default_factory=dict,
+        description="joint targets (rad) for poses reached with moveJ; the other poses use moveL to the TCP pose",
+    )
     poses: dict[str, list[float]] = Field(
         default_factory=lambda: {
             "holder": [0.30, -0.20, 0.25, 0.0, 3.1416, 0.0],
@@ -181,6 +246,14 @@ class UR3Cfg(Strict):
                 raise ValueError(f"pose {name!r} must be 6 finite numbers [x, y, z, rx, ry, rz]")
         return v
 
+    @field_validator("joint_poses")
+    @classmethod
+    def _six_joints(cls, v: dict[str, list[float]]) -> dict[str, list[float]]:
+        for name, q in v.items():
+            if len(q) != 6 or not all(math.isfinite(x) for x in q):
+                raise ValueError(f"joint pose {name!r} must be 6 finite joint angles (rad)")
+        return v
+
 
 class SimTriggerCfg(Strict):
     driver: Literal["sim"] = "sim"
@@ -195,12 +268,19 @@ class GelloTriggerCfg(Strict):
 
     driver: Literal["gello"] = "gello"
     port: str = "/dev/ttyUSB2"
-    baud: int = 57600
+    baud: Literal[9600, 57600, 115200, 1000000, 2000000, 3000000, 4000000] = 57600
     servo_id: int = Field(7, ge=0, le=252)
-    open_deg: float = 20.0
-    closed_deg: float = -22.0
-    poll_hz: PositiveFloat = 200.0
+    open_deg: float = Field(20.0, allow_inf_nan=False, description="Present Position (deg) with the trigger released")
+    closed_deg: float = Field(-22.0, allow_inf_nan=False, description="Present Position (deg) fully squeezed")
+    poll_hz: PositiveFloat = Field(200.0, description="Present Position reads per second (reader thread)")
+    retry_backoff_s: PositiveFloat = Field(0.1, description="pause after a failed read before the next try")
     stale_after_s: PositiveFloat = 0.25
+
+    @model_validator(mode="after")
+    def _distinct_angles(self) -> "GelloTriggerCfg":
+        if abs(self.closed_deg - self.open_deg) < 1.0:
+            raise ValueError("open_deg and closed_deg must differ by at least 1 degree (run `squeezelab calibrate-trigger`)")
+        return self
 
 
 def _union(*types: type) -> Any:
@@ -255,7 +335,7 @@ class LiquidCfg(Strict):
     name: str = "water + 2 wt% xanthan gum"
     density_g_ml: PositiveFloat = 1.0
     yield_stress_pa: NonNegFloat = 20.0
-    consistency_pa_sn: PositiveFloat = 3.0       # K in tau = tau_y + K * rate^n
+    consistency_pa_sn: PositiveFloat = 3.65       # K in tau = tau_y + K * rate^n
     flow_index: Annotated[float, Field(gt=0, le=1)] = 0.5
     surface_tension_n_m: NonNegFloat = 0.07
 
@@ -269,11 +349,11 @@ class OrificeCfg(Strict):
 
 
 class DisturbanceCfg(Strict):
-    resistance_sigma: NonNegFloat = Field(0.05, description="log-sd of the flow-resistance fluctuation")
-    resistance_tau_s: PositiveFloat = 2.0
-    bubble_rate_hz: NonNegFloat = Field(0.03, description="air pockets passing the opening")
-    bubble_duration_s: PositiveFloat = 0.15
-    bubble_gain: PositiveFloat = Field(2.5, description="conductance multiplier while a bubble passes")
+    resistance_sigma: NonNegFloat = Field(0.03, description="log-sd of the flow-resistance fluctuation")
+    resistance_tau_s: PositiveFloat = 1.0
+    bubble_rate_hz: NonNegFloat = Field(0.08, description="air pockets passing the opening")
+    bubble_duration_s: PositiveFloat = 0.2
+    bubble_gain: PositiveFloat = Field(4.0, description="conductance multiplier while a bubble passes")
     air_ingress_pa: PositiveFloat = Field(250.0, description="under-pressure at which air is sucked in")
     atmosphere_drift_pa: NonNegFloat = Field(30.0, description="slow weather drift of atmospheric pressure")
 
@@ -284,13 +364,13 @@ class BottleCfg(Strict):
     preset: str = "condiment-xanthan"
     diameter_mm: PositiveFloat = 64.0
     volume_ml: PositiveFloat = 350.0
-    squeeze_length_mm: PositiveFloat = Field(90.0, description="effective length of wall the fingers deform")
-    squeeze_exponent: Annotated[float, Field(ge=1, le=3)] = Field(2.0, description="p in V_sq ~ (d + d0)^p")
-    squeeze_offset_mm: NonNegFloat = Field(4.0, description="d0: the wall's initial give")
+    squeeze_length_mm: PositiveFloat = Field(55.0, description="effective length of wall the fingers deform")
+    squeeze_exponent: Annotated[float, Field(ge=1, le=3)] = Field(1.3, description="p in V_sq ~ (d + d0)^p")
+    squeeze_offset_mm: NonNegFloat = Field(0.5, description="d0: the wall's initial give")
     wall_compliance_ml_kpa: NonNegFloat = Field(2.0, description="volume the walls give per kPa inside")
     wall_stiffness_n_mm: PositiveFloat = Field(0.35, description="contact force per mm of squeeze (walls)")
-    fill_g: PositiveFloat = 230.0
-    fill_jitter_g: NonNegFloat = 5.0
+    fill_g: PositiveFloat = 262.0
+    fill_jitter_g: NonNegFloat = 6.0
     residual_g: NonNegFloat = Field(10.0, description="liquid that clings to the walls and never leaves")
     empty_mass_g: PositiveFloat = 38.0
     settle_tau_s: PositiveFloat = Field(0.9, description="liquid running down to the cap after inversion")
@@ -308,7 +388,7 @@ class SimPressureDevCfg(Strict):
     rate_jitter: Fraction = 0.05
     latency_s: NonNegFloat = 0.015
     latency_jitter_s: NonNegFloat = 0.005
-    noise_pa: NonNegFloat = 13.0
+    noise_pa: NonNegFloat = Field(20.0, description="MS5803-14BA at OSR 4096: 0.2 mbar RMS")
     quantum_pa: NonNegFloat = Field(10.0, description="0.1 mbar output resolution")
     drop_prob: Fraction = 0.005
     offset_pa: float = Field(0.0, description="sensor offset (cancels in P - P_rest)")
@@ -335,7 +415,7 @@ class SimGripperDevCfg(Strict):
 
 
 class SimTactileDevCfg(Strict):
-    rate_hz: PositiveFloat = 60.0
+    rate_hz: PositiveFloat = 30.0
     noise_n: NonNegFloat = 0.015
     drift_n_sqrt_s: NonNegFloat = 0.003
     pad_area_mm2: PositiveFloat = 144.0
@@ -367,7 +447,7 @@ class SimDevicesCfg(Strict):
 
 class SimConfig(Strict):
     atmosphere_pa: PositiveFloat = 101325.0
-    dt_max_s: Annotated[float, Field(gt=0, le=0.05)] = 0.004
+    dt_max_s: Annotated[float, Field(gt=0, le=0.05)] = 0.01
     bottle: BottleCfg = BottleCfg()
     devices: SimDevicesCfg = SimDevicesCfg()
 
@@ -386,12 +466,12 @@ class ProtocolCfg(Strict):
         "random", description="random: uniform in p_init_window_pa around P_rest; rest: start from P_rest"
     )
     p_init_window_pa: tuple[float, float] = (-2500.0, 2500.0)
-    grasp_width_mm: PositiveFloat = Field(66.0, description="loose grasp of the bottle")
+    grasp_width_mm: PositiveFloat = Field(64.5, description="loose grasp of the bottle")
     open_width_mm: PositiveFloat = Field(80.0, description="open, to take or leave the bottle")
     settle_s: NonNegFloat = Field(3.0, description="wait after inverting before reading P_rest")
     average_s: PositiveFloat = Field(0.5, description="averaging window for P_rest and P_upright")
     equalise_s: NonNegFloat = Field(1.5, description="upright wait for the air to equalise")
-    empty_threshold_pa: PositiveFloat = Field(40.0, description="inverted - upright below this: empty")
+    empty_threshold_pa: PositiveFloat = Field(100.0, description="inverted - upright below this: empty")
     record_squeeze: bool = Field(True, description="record the squeeze to P_init (negative /time)")
 
     @field_validator("p_init_window_pa")
@@ -414,9 +494,9 @@ class PIConfig(Strict):
     """u[k] = Kp e[k] + I[k],  I[k] = alpha I[k-1] + Ki Ts e[k],  e = P - setpoint (Pa),
     u = change of opening (mm): positive opens."""
 
-    kp_mm_pa: float = 1.6e-4
-    ki_mm_pa_s: float = 6.0e-4
-    alpha: Fraction = 0.97
+    kp_mm_pa: float = 4.0e-4
+    ki_mm_pa_s: float = 2.0e-3
+    alpha: Fraction = 0.95
     setpoint_offset_pa: float = 1200.0
 
 
@@ -425,14 +505,92 @@ class ConstantConfig(Strict):
     p_init: Literal["random", "rest"] = Field("rest", description="constant squeezing starts from rest")
 
 
+class ACTConfig(Strict):
+    """The ACT policy (agents/act): architecture, loss, optimiser, training schedule, inference.
+
+    Architecture and optimiser defaults are the original ACT's and LeRobot's
+    (width 512, 8 heads, feed-forward 3200, 4 encoder layers, latent 32,
+    dropout 0.1, kl_weight 10, AdamW lr 1e-5 for transformer and backbone,
+    weight decay 1e-4) except the chunk (10 steps = 0.6 s at 15 Hz, as in the
+    paper) and the decoder depth: 1 layer, as in LeRobot, because the original
+    stacks 7 but only ever uses the first one's output (tonyzhaozh/act#25).
+    ``steps`` and ``batch_size`` are sized for a 2-core CPU at the simulator's
+    72x96 images (docs/act.md).
+    """
+
+    # observation and action
+    chunk_size: int = Field(10, ge=1, le=1000, description="actions predicted per forward pass")
+    image_size: tuple[int, int] | None = Field(
+        None, description="model input [height, width]; None: the camera's own size (no resizing)")
+    # architecture
+    dim_model: int = Field(512, ge=8)
+    n_heads: int = Field(8, ge=1)
+    dim_feedforward: int = Field(3200, ge=1)
+    n_encoder_layers: int = Field(4, ge=1)
+    n_decoder_layers: int = Field(1, ge=1, description="1 as LeRobot: the original's 7 were never used (act#25)")
+    n_vae_encoder_layers: int = Field(4, ge=1)
+    latent_dim: int = Field(32, ge=1)
+    use_vae: bool = True
+    dropout: Fraction = 0.1
+    pre_norm: bool = False
+    # loss and optimiser
+    kl_weight: NonNegFloat = 10.0
+    lr: PositiveFloat = 1e-5
+    lr_backbone: NonNegFloat = Field(1e-5, description="0 freezes the backbone")
+    weight_decay: NonNegFloat = 1e-4
+    grad_clip_norm: NonNegFloat = Field(10.0, description="max gradient norm; 0 = no clipping")
+    # training schedule
+    steps: int = Field(3000, ge=1, description="optimiser steps (default sized for ~35 min on 2 CPU cores)")
+    batch_size: int = Field(8, ge=1)
+    val_fraction: Fraction = Field(0.2, description="share of trials held out for validation")
+    val_every: int = Field(250, ge=1, description="steps between validations (and best.pt)")
+    val_batches: int = Field(8, ge=1, description="batches per validation (fixed samples)")
+    save_every: int = Field(500, ge=1, description="steps between last.pt saves")
+    seed: int = 0
+    std_floor: PositiveFloat = Field(1e-2, description="lower bound of the normalisation std (as ACT)")
+    precision: Literal["auto", "fp32", "bf16"] = Field(
+        "auto", description="auto: bf16 autocast where the hardware has native bf16, else fp32")
+    calibrate_backbone: bool = Field(
+        True, description="without pretrained weights: set the frozen batch norms from training images")
+    cache_images_mb: NonNegFloat = Field(
+        4096.0, description="hold the training images in memory up to this size, else read per sample")
+    # inference
+    temporal_ensemble_coeff: float | None = Field(
+        None, description="None: first action of each chunk (the paper); else exp(-coeff*i) ensembling")
+    threads: int | None = Field(None, ge=1, description="torch threads for inference; None: all cores")
+    compile: bool = Field(False, description="torch.compile the inference model (falls back if it fails)")
+
+    @model_validator(mode="after")
+    def _shapes(self) -> "ACTConfig":
+        if self.dim_model % self.n_heads:
+            raise ValueError(f"dim_model {self.dim_model} must be a multiple of n_heads {self.n_heads}")
+        if self.dim_model % 4:
+            raise ValueError("dim_model must be a multiple of 4 (2-D sine position embedding)")
+        if self.image_size is not None and not all(16 <= v <= 4096 for v in self.image_size):
+            raise ValueError("image_size must be [height, width], each 16..4096 pixels")
+        return self
+
+    @classmethod
+    def tiny(cls, **overrides: Any) -> "ACTConfig":
+        """A very small model and schedule for tests and smoke runs (seconds on a CPU)."""
+        base: dict[str, Any] = dict(
+            dim_model=32, n_heads=2, dim_feedforward=64, n_encoder_layers=1, n_decoder_layers=1,
+            n_vae_encoder_layers=1, latent_dim=4, steps=20, batch_size=4, val_every=10, val_batches=2,
+            save_every=10, dropout=0.0, lr=1e-3, lr_backbone=1e-4,
+        )
+        base.update(overrides)
+        return cls(**base)
+
+
 class AgentsCfg(Strict):
     pi: PIConfig = PIConfig()
     constant: ConstantConfig = ConstantConfig()
+    act: ACTConfig = ACTConfig()
 
 
 class EpisodesCfg(Strict):
     image_compression: Literal["none", "lzf", "gzip"] = "lzf"
-    flush_every: int = Field(15, ge=1, description="records buffered before a write")
+    flush_every: int = Field(150, ge=1, description="control steps buffered before a write (150 = 10 s)")
 
 
 class Config(Strict):
@@ -574,7 +732,14 @@ def load_config(
         k, v = parse_set(item)
         _set_dotted(extra, k, v)
     if extra:
-        merged = deep_merge(cfg.model_dump(), extra)
+        base = cfg.model_dump()
+        # Switching a device to another driver replaces its whole section
+        # (the settings of one driver mean nothing to another).
+        for kind, sec in extra.get("rig", {}).items():
+            if isinstance(sec, dict) and "driver" in sec and isinstance(base["rig"].get(kind), dict) \
+                    and base["rig"][kind].get("driver") != sec["driver"]:
+                base["rig"][kind] = {}
+        merged = deep_merge(base, extra)
         try:
             cfg = Config.model_validate(merged)
         except ValidationError as e:

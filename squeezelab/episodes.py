@@ -84,6 +84,10 @@ SCALE_STABLE = "scale/stable"
 BOTTLE_TIME = "bottle/time"
 BOTTLE_PRESSURE = "bottle/pressure"
 
+# Root attribute of a learned policy's rollouts: the agent that collected its training
+# data ("pi", "teleop"); `squeezelab score` pairs such trials with the paper's Π_PI / Π_Teleop.
+TRAINED_ON = "trained_on"
+
 QPOS_NAMES: tuple[str, ...] = ("width_mm",) + tuple(
     f"taxel{i}_{axis}_n" for i in range(4) for axis in ("fx", "fy", "fz")
 )
@@ -102,7 +106,7 @@ REQUIRED_ATTRS = (
 OPTIONAL_ATTRS = (
     "trial_in_bottle", "seed", "started_at", "rate_hz", "overruns", "p_upright",
     "qpos_names", "age_names", "image_height", "image_width", "fault", "duration_s",
-    "operator", "person", "checkpoint_id", "checkpoint_path", "dataset_id", "t_origin",
+    "operator", "person", "checkpoint_id", "checkpoint_path", "dataset_id", "t_origin", TRAINED_ON,
 )
 
 MANIFEST = "manifest.json"
@@ -199,7 +203,7 @@ class EpisodeWriter:
         attrs: dict[str, Any],
         image_shape: tuple[int, int] | None,
         compression: str = "lzf",
-        flush_every: int = 15,
+        flush_every: int = 150,
         with_gripper: bool = True,
         with_trigger: bool = False,
     ) -> None:
@@ -255,21 +259,22 @@ class EpisodeWriter:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             f = h5py.File(self.tmp, "w", libver="latest")
             self._init_file(f)
-            buf: list[StepRecord] = []
+            steps: list[StepRecord] = []
+            rows: dict[tuple[str, ...], list[list]] = {}
             while True:
                 kind, item = self._q.get()
                 if kind == "step":
-                    buf.append(item)
-                    if len(buf) >= self.flush_every:
-                        self._write_steps(f, buf)
-                        buf = []
-                        f.flush()
-                elif kind == "scale":
-                    self._append_rows(f, (SCALE_TIME, SCALE_WEIGHT, SCALE_STABLE), item)
-                elif kind == "bottle":
-                    self._append_rows(f, (BOTTLE_TIME, BOTTLE_PRESSURE), item)
+                    steps.append(item)
+                    if len(steps) >= self.flush_every:
+                        self._flush(f, steps, rows)
+                        steps, rows = [], {}
+                elif kind == "scale" or kind == "bottle":
+                    names = (SCALE_TIME, SCALE_WEIGHT, SCALE_STABLE) if kind == "scale" else (BOTTLE_TIME, BOTTLE_PRESSURE)
+                    buf = rows.setdefault(names, [[] for _ in names])
+                    for col, vals in zip(buf, item):
+                        col.extend(vals)
                 elif kind == "finish":
-                    self._write_steps(f, buf)
+                    self._flush(f, steps, rows)
                     stop_reason, complete, t_origin, attrs = item
                     self._finalise(f, stop_reason, complete, t_origin, attrs)
                     f.close()
@@ -288,6 +293,12 @@ class EpisodeWriter:
         finally:
             self._done.set()
 
+    def _flush(self, f: h5py.File, steps: list[StepRecord], rows: dict[tuple[str, ...], list[list]]) -> None:
+        self._write_steps(steps)
+        for names, cols in rows.items():
+            self._append_rows(names, cols)
+        f.flush()
+
     def _init_file(self, f: h5py.File) -> None:
         root = f
         for k, v in self.attrs.items():
@@ -305,51 +316,50 @@ class EpisodeWriter:
         if self.with_trigger:
             cols[TRIGGER] = _OPTIONAL_COLUMNS[TRIGGER]
         self._cols = cols
+        self._ds: dict[str, h5py.Dataset] = {}
         for name, (dtype, shape, _) in cols.items():
-            f.create_dataset(name, shape=(0,) + shape, maxshape=(None,) + shape, dtype=dtype,
-                             chunks=(256,) + shape)
+            self._ds[name] = f.create_dataset(name, shape=(0,) + shape, maxshape=(None,) + shape, dtype=dtype,
+                                              chunks=(256,) + shape)
         if self.image_shape is not None:
             h, w = self.image_shape
-            f.create_dataset(IMAGES, shape=(0, h, w, 3), maxshape=(None, h, w, 3), dtype=np.uint8,
-                             chunks=(1, h, w, 3), compression=self.compression)
+            self._ds[IMAGES] = f.create_dataset(IMAGES, shape=(0, h, w, 3), maxshape=(None, h, w, 3),
+                                                dtype=np.uint8, chunks=(1, h, w, 3), compression=self.compression)
             root.attrs["image_height"] = h
             root.attrs["image_width"] = w
         for name, dtype in ((SCALE_TIME, np.float64), (SCALE_WEIGHT, np.float64), (SCALE_STABLE, np.bool_),
                             (BOTTLE_TIME, np.float64), (BOTTLE_PRESSURE, np.float64)):
-            f.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dtype, chunks=(1024,))
+            self._ds[name] = f.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dtype, chunks=(1024,))
 
-    def _write_steps(self, f: h5py.File, buf: list[StepRecord]) -> None:
+    def _write_steps(self, buf: list[StepRecord]) -> None:
         if not buf:
             return
-        n0 = f[TIME].shape[0]
+        n0 = self.steps
         n1 = n0 + len(buf)
         for name, (dtype, shape, attr) in self._cols.items():
             vals = [getattr(r, attr) for r in buf]
             arr = np.asarray([np.full(shape, np.nan) if v is None else v for v in vals], dtype=dtype)
             arr = arr.reshape((len(buf),) + shape)
-            ds = f[name]
+            ds = self._ds[name]
             ds.resize((n1,) + shape)
             ds[n0:n1] = arr
         if self.image_shape is not None:
-            ds = f[IMAGES]
-            ds.resize((n1,) + ds.shape[1:])
             h, w = self.image_shape
-            blank = None
-            for i, r in enumerate(buf):
-                img = r.image
-                if img is None or img.shape != (h, w, 3):
-                    if blank is None:
-                        blank = np.zeros((h, w, 3), np.uint8)
-                    img = blank
-                ds[n0 + i] = img
+            blank = np.zeros((h, w, 3), np.uint8)
+            frames = np.stack([r.image if r.image is not None and r.image.shape == (h, w, 3) else blank
+                               for r in buf])
+            ds = self._ds[IMAGES]
+            ds.resize((n1, h, w, 3))
+            ds[n0:n1] = frames
         self.steps = n1
 
-    @staticmethod
-    def _append_rows(f: h5py.File, names: Sequence[str], cols: Sequence[list]) -> None:
-        n0 = f[names[0]].shape[0]
+    def _append_rows(self, names: Sequence[str], cols: Sequence[list]) -> None:
+        if not cols[0]:
+            return
+        ds0 = self._ds[names[0]]
+        n0 = ds0.shape[0]
         n1 = n0 + len(cols[0])
         for name, vals in zip(names, cols):
-            ds = f[name]
+            ds = self._ds[name]
             ds.resize((n1,))
             ds[n0:n1] = np.asarray(vals, dtype=ds.dtype)
 

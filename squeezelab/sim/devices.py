@@ -79,8 +79,8 @@ class SimPressure(PressureSensor):
         self.c = cfg.sim.devices.pressure
         self.engine = engine
         self.rng = engine.rng("pressure")
-        self._next_sample = math.inf
-        self._out = _Delayed()
+        self._measure_t = math.inf
+        self._arrive_t = -math.inf
         engine.add(self)
 
     @property
@@ -88,24 +88,26 @@ class SimPressure(PressureSensor):
         return "simulated bottle"
 
     def first_event(self, t: float) -> float:
-        self._next_sample = t + self.rng.uniform(0, 1 / self.c.rate_hz)
-        return self._next_sample
+        self._measure_t = t + self.rng.uniform(0, 1 / self.c.rate_hz)
+        return self._schedule()
+
+    def _schedule(self) -> float:
+        """The next notification: measured at ``_measure_t``, arriving a latency later (in order)."""
+        c = self.c
+        lat = max(0.001, c.latency_s + c.latency_jitter_s * float(self.rng.standard_normal()))
+        self._arrive_t = max(self._measure_t + lat, self._arrive_t + 1e-4)
+        return self._arrive_t
 
     def on_event(self, t: float) -> float:
         c = self.c
-        if t >= self._next_sample:
-            w = self.engine.world
-            if self.rng.random() >= c.drop_prob:
-                p = w.sensor_pa + c.offset_pa + c.noise_pa * float(self.rng.standard_normal())
-                if c.quantum_pa > 0:
-                    p = round(p / c.quantum_pa) * c.quantum_pa
-                lat = max(0.0, c.latency_s + c.latency_jitter_s * float(self.rng.standard_normal()))
-                self._out.push(t + lat, p)
-            period = 1.0 / c.rate_hz * (1.0 + c.rate_jitter * float(self.rng.uniform(-1, 1)))
-            self._next_sample = t + period
-        for p in self._out.due(t):
+        if self.rng.random() >= c.drop_prob:
+            p = self.engine.world.pressure_at(self._measure_t) + c.offset_pa \
+                + c.noise_pa * float(self.rng.standard_normal())
+            if c.quantum_pa > 0:
+                p = round(p / c.quantum_pa) * c.quantum_pa
             self.pressure.publish(p, t)
-        return min(self._next_sample, self._out.next_time())
+        self._measure_t += 1.0 / c.rate_hz * (1.0 + c.rate_jitter * float(self.rng.uniform(-1, 1)))
+        return self._schedule()
 
 
 class SimScale(Scale):
@@ -177,9 +179,10 @@ class SimTactile(Tactile):
         self.engine = engine
         self.rng = engine.rng("tactile")
         self.forces = LazyStream("tactile")
-        self._drift = np.zeros((4, 3), np.float32)
+        self._drift = [0.0] * 12
         self._drift_t = clock.now()
-        self._centre = np.zeros(2, np.float32)
+        self._held = False
+        self.new_grasp()
         self._next = math.inf
         engine.add(self)
 
@@ -193,38 +196,54 @@ class SimTactile(Tactile):
     def new_grasp(self) -> None:
         """Each grasp lands the bottle a little differently on the pad."""
         self._centre = self.rng.uniform(-1.5, 1.5, 2).astype(np.float32)
+        self._d2 = ((self.TAXEL_XY - self._centre) ** 2).sum(axis=1).tolist()
+        self._side = np.sign(self.TAXEL_XY[:, 0] - self._centre[0]).tolist()
 
     def first_event(self, t: float) -> float:
         self._next = t + self.rng.uniform(0, 1 / self.c.rate_hz)
         return self._next
 
     def on_event(self, t: float) -> float:
-        normal, shear, contact_w = self.engine.world.contact()
+        w = self.engine.world
+        held = w.held
+        if held and not self._held:
+            self.new_grasp()
+        self._held = held
+        normal, shear, contact_w = w.contact()
         self.forces.publish_lazy(lambda: self._forces(t, normal, shear, contact_w), t + self.c.latency_s)
         self._next = t + 1.0 / self.c.rate_hz
         return self._next
 
     def _forces(self, t: float, normal: float, shear: float, contact_w: float) -> np.ndarray:
+        """(4, 3) forces in N: the contact spread over the taxels, plus drift and noise, clamped.
+
+        Plain float arithmetic on 12 numbers (numpy's per-call cost would dominate)."""
         c = self.c
-        dt = max(0.0, t - self._drift_t)
+        dt = t - self._drift_t
         self._drift_t = t
+        z = self.rng.standard_normal(24).tolist()
+        drift = self._drift
         if c.drift_n_sqrt_s > 0 and dt > 0:
-            self._drift += (c.drift_n_sqrt_s * math.sqrt(dt)) * self.rng.standard_normal((4, 3)).astype(np.float32)
-        out = np.zeros((4, 3), np.float32)
+            k = c.drift_n_sqrt_s * math.sqrt(dt)
+            for i in range(12):
+                drift[i] += k * z[i]
+        noise = c.noise_n
+        out = [drift[i] + noise * z[12 + i] for i in range(12)]
         if normal > 0:
             spread = 2.5 + 0.25 * contact_w
-            d2 = ((self.TAXEL_XY - self._centre) ** 2).sum(axis=1)
-            wts = np.exp(-d2 / (2 * spread * spread))
-            wts /= wts.sum()
-            out[:, 2] = -normal * wts                       # compression is negative z
-            out[:, 1] = shear * wts                          # along the bottle's axis
-            out[:, 0] = 0.08 * normal * wts * np.sign(self.TAXEL_XY[:, 0] - self._centre[0])
-        out += self._drift
-        if c.noise_n > 0:
-            out += c.noise_n * self.rng.standard_normal((4, 3)).astype(np.float32)
-        np.clip(out[:, :2], -5.0, 5.0, out=out[:, :2])
-        np.clip(out[:, 2], -10.0, 0.0, out=out[:, 2])
-        return out
+            inv = -0.5 / (spread * spread)
+            wts = [math.exp(d * inv) for d in self._d2]
+            total = sum(wts)
+            for i in range(4):
+                wi = wts[i] / total
+                out[3 * i] += 0.08 * normal * wi * self._side[i]
+                out[3 * i + 1] += shear * wi
+                out[3 * i + 2] -= normal * wi
+        for i in range(4):
+            for j, (lo, hi) in enumerate(((-5.0, 5.0), (-5.0, 5.0), (-10.0, 0.0))):
+                v = out[3 * i + j]
+                out[3 * i + j] = lo if v < lo else (hi if v > hi else v)
+        return np.array(out, dtype=np.float32).reshape(4, 3)
 
 
 class SimCamera(Camera):

@@ -203,6 +203,23 @@ class BottleWorld:
         self.bubbles = 0
         self.ingress_ml = 0.0
 
+        # Constants of the inner loop
+        self.dt_quiet = max(self.dt_max, 0.05)
+        self._residual_ml = b.residual_g / self.rho
+        self._settle_tau = b.settle_tau_s
+        self._eq_tau = b.equalise_tau_s
+        self._dist = b.disturbances
+        self._res_sigma = b.disturbances.resistance_sigma
+        self._res_inv_tau = 1.0 / b.disturbances.resistance_tau_s
+        self._atm_drift = b.disturbances.atmosphere_drift_pa
+        self._bubble_rate = b.disturbances.bubble_rate_hz
+        self._ingress = b.disturbances.air_ingress_pa
+        self._impact_k = self.impact_v / G
+        # rho * g * h per mL of free liquid (Pa / mL), h = V / area
+        self._head_k = self.rho * 1000.0 * G * (1000.0 / self.area_mm2) / 1000.0
+        self._quiet = False
+        self._p_hist: deque[tuple[float, float]] = deque(maxlen=12)
+        self.p_open = cfg.atmosphere_pa
         self.falling: deque[tuple[float, float]] = deque()
         self.pan_g = 0.0
         self.impact_g = 0.0
@@ -304,110 +321,158 @@ class BottleWorld:
 
     # ------------------------------------------------------------------ integration
     def advance_to(self, t: float) -> None:
+        """Step on a fixed grid until the world is at or just past ``t``.
+
+        The grid is ``dt_max`` while anything moves and ``dt_quiet`` when
+        nothing does (bottle at rest, no flow, gripper still), so an arm move
+        or a settling wait costs few steps.  Between two grid points the
+        sensor pressure is interpolated (:meth:`pressure_at`).
+        """
         while self.t < t:
-            dt = t - self.t
-            if dt > self.dt_max:
-                dt = self.dt_max
-            self._step(dt)
+            self._step(self.dt_max if not self._quiet else self.dt_quiet)
+
+    def pressure_at(self, t: float) -> float:
+        """Pressure at the sensor at a recent time ``t`` (linear between grid points).
+
+        The last few grid points are kept so that a sensor can be sampled at
+        its measurement time although its reading is delivered (and the
+        world advanced) a latency later.
+        """
+        hist = self._p_hist
+        if t >= self.t or not hist:
+            return self.p_open
+        t1, p1 = self.t, self.p_open
+        for t0, p0 in reversed(hist):
+            if t0 <= t:
+                return p0 + (p1 - p0) * ((t - t0) / (t1 - t0)) if t1 > t0 else p1
+            t1, p1 = t0, p0
+        return hist[0][1]
 
     def _step(self, dt: float) -> None:
-        t = self.t + dt
         b = self.b
-        # Gripper: commands take effect after their latency.
+        t = self.t + dt
+        self._p_hist.append((self.t, self.p_open))
+        moving = False
+
+        # Gripper: commands take effect after their latency, then the position loop moves.
         cmds = self._pending_cmds
+        g = self.gripper
         while cmds and cmds[0][0] <= t:
             _, w, v = cmds.popleft()
-            self.gripper.target = w
-            self.gripper.speed = v
-        self.gripper.step(dt)
+            g.target = w
+            g.speed = v
+        if g.width != g.target:
+            g.step(dt)
+            moving = True
 
         # Orientation (the arm turning the bottle)
         if self._turn is not None:
             t0, t1, s0, s1 = self._turn
-            f = smoothstep((t - t0) / (t1 - t0))
-            self.orient = s0 + (s1 - s0) * f
+            self.orient = s0 + (s1 - s0) * smoothstep((t - t0) / (t1 - t0))
             if t >= t1:
                 self.orient = s1
                 self._turn = None
+            moving = True
         inverted = self.orient > 0.5
-        free_liquid = self.free_liquid_ml
-        target = 1.0 if (inverted and free_liquid > 0.5) else 0.0
-        k = dt / b.settle_tau_s
-        self.settle += (target - self.settle) * (k if k < 1.0 else 1.0)
+        free = self.liquid_ml - self._residual_ml
+        if free < 0.0:
+            free = 0.0
+        target = 1.0 if (inverted and free > 0.5) else 0.0
+        if self.settle != target:
+            k = dt / self._settle_tau
+            self.settle += (target - self.settle) * (k if k < 1.0 else 1.0)
+            if abs(self.settle - target) < 1e-4:
+                self.settle = target
+            else:
+                moving = True
 
-        # Disturbances: flow resistance (OU on the log-conductance), atmosphere drift
-        dist = b.disturbances
-        if dist.resistance_sigma > 0:
-            th = dt / dist.resistance_tau_s
-            self._log_g += -self._log_g * th + dist.resistance_sigma * math.sqrt(2 * th) * self._normal()
-        if dist.atmosphere_drift_pa > 0:
+        # Disturbances: flow resistance (OU on the log-conductance), weather.
+        if self._res_sigma > 0.0:
+            th = dt * self._res_inv_tau
+            self._log_g += -self._log_g * th + self._res_sigma * math.sqrt(2.0 * th) * self._normal()
+        if self._atm_drift > 0.0:
             th = dt / 600.0
-            self._atm_x += -self._atm_x * th + math.sqrt(2 * th) * self._normal()
-            self.p_atm = self.p_atm0 + dist.atmosphere_drift_pa * self._atm_x
+            self._atm_x += -self._atm_x * th + math.sqrt(2.0 * th) * self._normal()
+            self.p_atm = self.p_atm0 + self._atm_drift * self._atm_x
 
-        self._update_state(dt)
-        self.t = t
+        # Pressure from the state: squeeze -> free volume -> gas law with compliant walls.
+        self._update_pressure(free)
 
-        # Fall onto the scale pan
+        # Move liquid and air for dt.
+        q = self.flow_ml_s
+        p = self.p_air
+        dist = self._dist
+        if self.sealed:
+            if q > 0.0:
+                moving = True
+                if self._bubble_rate > 0.0 and self._uniform() < self._bubble_rate * dt:
+                    self.bubble_until = self.t + dist.bubble_duration_s * (0.5 + self._uniform())
+                    self.bubbles += 1
+                if self.t < self.bubble_until:
+                    # An air pocket at the opening: air leaves instead of liquid for a moment.
+                    air_ml = q * dist.bubble_gain * dt
+                    half = 0.5 * self.v_air if self.v_air > 0.0 else 0.0
+                    self.air -= p * (air_ml if air_ml < half else half)
+                    q *= 0.3
+                    self.flow_ml_s = q
+                out = q * dt
+                if out > free:
+                    out = free
+                self.liquid_ml -= out
+                grams = out * self.rho
+                self.dispensed_g += grams
+                self.falling.append((t + self.fall_s, grams))
+            dp = self.p_open - self.p_atm
+            if dp < -self._ingress:
+                # Under-pressure at the opening sucks air in (gurgling).
+                d_air = (-self._ingress - dp) * (self.v_air + self._a * p) * min(1.0, dt / 0.05)
+                self.air += d_air
+                self.ingress_ml += d_air / max(p, 1.0)
+                moving = True
+        else:
+            # Open to the air: the headspace equalises with the atmosphere.
+            k = dt / self._eq_tau
+            self.air += (self.p_atm * self.v_air - self.air) * (k if k < 1.0 else 1.0)
+            if abs(self.p_air - self.p_atm) > 0.5:
+                moving = True
+
+        # Fall onto the scale pan; the stream's momentum presses on it.
         fall = self.falling
         landed = 0.0
         while fall and fall[0][0] <= t:
             landed += fall.popleft()[1]
+        if landed or fall:
+            moving = True
         self.pan_g += landed
-        # Momentum of the stream hitting the pan, in grams-force.
-        self.impact_g = (landed / dt) * self.impact_v / G if dt > 0 else 0.0
+        self.impact_g = (landed / dt) * self._impact_k
+        self.t = t
+        self._quiet = not moving
 
-    def _update_state(self, dt: float) -> None:
-        """Pressure from the state; then (if dt > 0) move liquid and air for dt."""
-        b = self.b
-        v_sq = self.squeeze_volume(self.squeeze_depth())
-        v_free = self._free_volume(v_sq)
+    def _update_pressure(self, free: float) -> None:
+        d = self.squeeze_depth()
+        v_sq = self.squeeze_volume(d) if d > 0.0 else 0.0
+        v_free = self.b.volume_ml - v_sq - self.hand_ml - self.liquid_ml
         p = self._solve_pressure(v_free)
-        head = self.head_pa()
-        self.v_air = v_free + self._a * (p - self.p_atm)
         self.p_air = p
-        self.p_open = p + head
+        self.v_air = v_free + self._a * (p - self.p_atm)
         inverted = self.orient > 0.5
-        sealed = inverted and self.settle > 0.5 and self.free_liquid_ml > 0.5
+        if inverted:
+            head = self._head_k * free * self.settle * (2.0 * self.orient - 1.0)
+        else:
+            head = 0.0
+        self.p_open = p + head
+        sealed = inverted and self.settle > 0.5 and free > 0.5
         self.sealed = sealed
-        dp = self.p_open - self.p_atm
         q = 0.0
         if sealed:
-            q = self.flow_law(dp)
+            q = self.flow_law(self.p_open - self.p_atm)
             if q > 0.0:
                 q *= math.exp(self._log_g)
         self.flow_ml_s = q
-        if dt <= 0.0:
-            return
-        dist = b.disturbances
-        if sealed:
-            # Air pockets passing the opening: air leaves instead of liquid for a moment.
-            if q > 0.0 and dist.bubble_rate_hz > 0 and self._uniform() < dist.bubble_rate_hz * dt:
-                self.bubble_until = self.t + dist.bubble_duration_s * (0.5 + self._uniform())
-                self.bubbles += 1
-            if self.t < self.bubble_until and q > 0.0:
-                air_ml = q * dist.bubble_gain * dt
-                self.air -= p * min(air_ml, 0.5 * max(self.v_air, 0.0))
-                q *= 0.3
-                self.flow_ml_s = q
-            # Under-pressure at the opening sucks air in (gurgling).
-            if dp < -dist.air_ingress_pa:
-                deficit = -dist.air_ingress_pa - dp
-                d_air = deficit * (self.v_air + self._a * p) * min(1.0, dt / 0.05)
-                self.air += d_air
-                self.ingress_ml += d_air / max(p, 1.0)
-            out = q * dt
-            if out > 0.0:
-                out = min(out, self.free_liquid_ml)
-                self.liquid_ml -= out
-                g = out * self.rho
-                self.dispensed_g += g
-                self.falling.append((self.t + dt + self.fall_s, g))
-        else:
-            # Open to the air: the headspace equalises with the atmosphere.
-            k = dt / b.equalise_tau_s
-            target = self.p_atm * self.v_air
-            self.air += (target - self.air) * (k if k < 1.0 else 1.0)
+
+    def _update_state(self, dt: float) -> None:
+        """Recompute the derived state (pressure, flow) without moving time."""
+        self._update_pressure(self.free_liquid_ml)
 
     # ------------------------------------------------------------------ outputs
     @property

@@ -1,0 +1,195 @@
+"""``squeezelab score`` and ``squeezelab plot``: the paper's evaluation of collected trials.
+
+``score`` reads trial files (read-only; only attributes, time, pressure and
+scale), prints per-trial scores, per-group summaries, pairwise comparisons and
+the beats-best shares as tables (or, with ``--json``, the same content as JSON
+on stdout and nothing else there), and optionally draws the paper's histograms.
+Bad files are listed with their path and reason and left out; the command fails
+(exit 1) only when nothing at all could be scored.  ``plot`` draws one trial.
+The computations live in :mod:`squeezelab.scoring`, the figures in
+:mod:`squeezelab.plots`; docs/scoring.md explains every number.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.table import Table
+
+from squeezelab.cli import app, console, err_console
+from squeezelab.metrics import DISCARD_S
+from squeezelab.scoring import (
+    BOOTSTRAP_REPS, BOOTSTRAP_SEED, LEFT_OUT_REASONS, ScoreReport, score_paths,
+)
+
+
+def _f(x: float | None, fmt: str = ".1f", unit: str = "") -> str:
+    return "—" if x is None or not math.isfinite(x) else f"{x:{fmt}}{unit}"
+
+
+def _pct(x: float | None) -> str:
+    return "—" if x is None or not math.isfinite(x) else f"{100 * x:.1f} %"
+
+
+def _check_discard(value: float) -> float:
+    if not math.isfinite(value) or value < 0:
+        raise typer.BadParameter("must be a finite number of seconds >= 0", param_hint="--discard")
+    return value
+
+
+def _trials_table(report: ScoreReport) -> Table:
+    t = Table(title=f"Trials scored ({len(report.trials)})", title_justify="left")
+    for name, just in (("group", "left"), ("trial file", "left"), ("σ Pa", "right"), ("flow g/s", "right"),
+                       ("fit RMSE g", "right"), ("duration s", "right"), ("stop", "left")):
+        t.add_column(name, justify=just)
+    for s in report.trials:
+        t.add_row(s.group(report.by), s.path, _f(s.sigma_pa), _f(s.flow_g_s, ".2f"), _f(s.rmse_g, ".2f"),
+                  _f(s.duration_s, ".1f"), s.stop_reason)
+    return t
+
+
+def _groups_table(report: ScoreReport) -> Table:
+    t = Table(title=f"Groups (by {report.by}; σ over t ≥ {report.discard_s:g} s)", title_justify="left")
+    for name, just in (("group", "left"), ("n", "right"), ("σ mean ± sd Pa", "right"), ("min", "right"),
+                       ("median", "right"), ("max", "right"), ("left out", "left")):
+        t.add_column(name, justify=just)
+    for g in report.groups:
+        left = ", ".join(f"{v} {k}" for k, v in g.left_out.items() if v) or "none"
+        mean_sd = "—" if g.n == 0 else f"{_f(g.mean)} ± {_f(g.sd)}"
+        t.add_row(g.key, str(g.n), mean_sd, _f(g.min), _f(g.median), _f(g.max), left)
+        if g.paper is not None:
+            p = g.paper
+            ms = f"{p.mean:.0f} ± {p.sd:.0f}" if p.mean is not None and p.sd is not None else "—"
+            t.add_row(f"  [dim]paper {p.label}[/]", f"[dim]{p.n}[/]", f"[dim]{ms}[/]",
+                      f"[dim]{_f(p.best, '.0f')}[/]", "", "", "", style="dim")
+    return t
+
+
+def _pairs_table(report: ScoreReport) -> Table:
+    b = report.bootstrap
+    t = Table(title="P[A scores better (lower σ) than B]", title_justify="left",
+              caption=f"Gaussian: Φ((μB − μA)/√(sA² + sB²)), the paper's assumption.  Empirical: Mann–Whitney AUC, "
+                      f"{b.get('reps')} bootstrap resamples (seed {b.get('seed')}), percentile 95 % interval.",
+              caption_justify="left")
+    cols = ["A", "B", "Gaussian", "empirical (AUC)", "95 % interval"]
+    if report.reference:
+        cols.append("paper")
+    for c in cols:
+        t.add_column(c, justify="left" if c in ("A", "B") else "right")
+    for p in report.pairs:
+        row = [p.a, p.b, _pct(p.gaussian_p), _pct(p.auc), f"{_pct(p.auc_lo)} – {_pct(p.auc_hi)}"]
+        if report.reference:
+            row.append(_pct(p.paper_p))
+        t.add_row(*row)
+    return t
+
+
+def _beats_table(report: ScoreReport) -> Table:
+    t = Table(title="Share of a group's trials that beat another group's best σ", title_justify="left")
+    cols = ["group", "beats best of", "that best Pa", "share"]
+    if report.reference:
+        cols.append("paper")
+    for c in cols:
+        t.add_column(c, justify="right" if c in ("that best Pa", "share", "paper") else "left")
+    for b in report.beats_best:
+        row = [b.group, b.other, _f(b.other_best), f"{_pct(b.share)} ({b.count}/{b.n})"]
+        if report.reference:
+            row.append(_pct(b.paper_share))
+        t.add_row(*row)
+    return t
+
+
+def _print_report(report: ScoreReport, brief: bool) -> None:
+    if report.trials and not brief:
+        console.print(_trials_table(report))
+    if report.groups:
+        console.print(_groups_table(report))
+    if report.pairs:
+        console.print(_pairs_table(report))
+    if report.beats_best:
+        console.print(_beats_table(report))
+    if report.left_out:
+        counts = {r: sum(1 for x in report.left_out if x.reason == r) for r in LEFT_OUT_REASONS}
+        head = ", ".join(f"{v} {k}" for k, v in counts.items() if v)
+        console.print(f"[yellow]Left out: {len(report.left_out)} trial file(s) ({head})[/]", highlight=False)
+        for x in report.left_out:
+            console.print(f"  {x.path}: {x.reason}: {x.detail}", highlight=False, markup=False, soft_wrap=True)
+    for p in report.problems:
+        console.print(f"input {p.path}: {p.reason}", style="yellow", highlight=False, markup=False, soft_wrap=True)
+
+
+@app.command()
+def score(
+    dirs: list[Path] = typer.Argument(..., metavar="DIR...", help="dataset folders (or single trial files)",
+                                      show_default=False),
+    as_json: bool = typer.Option(False, "--json", help="write the results as JSON to stdout (nothing else there)"),
+    plot: Optional[Path] = typer.Option(None, "--plot", metavar="FILE.png", help="draw the paper's histograms to FILE.png"),
+    discard: float = typer.Option(DISCARD_S, "--discard", metavar="S", help="seconds of /time left out of every score",
+                                  callback=_check_discard),
+    by: str = typer.Option("agent", "--by", help="group trials by agent or by dataset folder"),
+    reference: Optional[str] = typer.Option(None, "--reference", metavar="paper",
+                                            help="show the paper's figures beside the matching groups"),
+    brief: bool = typer.Option(False, "--brief", help="leave the per-trial table out"),
+    bootstrap: int = typer.Option(BOOTSTRAP_REPS, "--bootstrap", min=100, help="bootstrap resamples for the AUC interval"),
+    seed: int = typer.Option(BOOTSTRAP_SEED, "--seed", help="bootstrap seed (same seed, same interval)"),
+) -> None:
+    """Score trials as the paper does: σ of the pressure after the first 2 s, per trial, per group, and
+    P[A better than B] for every pair of groups."""
+    if by not in ("agent", "dataset"):
+        raise typer.BadParameter("choose agent or dataset", param_hint="--by")
+    if reference not in (None, "paper"):
+        raise typer.BadParameter("the only reference is 'paper'", param_hint="--reference")
+    report = score_paths(dirs, discard=discard, by=by, reference=reference,  # type: ignore[arg-type]
+                         reps=bootstrap, seed=seed)
+    if as_json:
+        sys.stdout.write(json.dumps(report.to_dict(), indent=1, allow_nan=False) + "\n")
+        sys.stdout.flush()
+    else:
+        _print_report(report, brief)
+    if plot is not None and report.trials:
+        from squeezelab.plots import PlotsUnavailable, score_histograms
+
+        try:
+            out = score_histograms(report, plot)
+        except PlotsUnavailable as e:
+            err_console.print(f"[yellow]--plot skipped:[/] {e}", highlight=False)
+        except OSError as e:
+            err_console.print(f"[red]--plot failed:[/] cannot write {plot}: {e}", highlight=False)
+            raise typer.Exit(1)
+        else:
+            (err_console if as_json else console).print(f"wrote {out}", highlight=False)
+    if not report.trials:
+        n = len(report.left_out)
+        err_console.print(f"[red]nothing could be scored[/] ({n} trial file(s) left out, "
+                          f"{len(report.problems)} input problem(s))", highlight=False)
+        raise typer.Exit(1)
+
+
+@app.command("plot")
+def plot_trial(
+    trial: Path = typer.Argument(..., metavar="TRIAL.h5", help="one trial file", show_default=False),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", metavar="FILE.png",
+                                       help="where to write the figure (default: ./<trial name>.png)"),
+    discard: float = typer.Option(DISCARD_S, "--discard", metavar="S", help="seconds of /time shaded and left out",
+                                  callback=_check_discard),
+) -> None:
+    """Draw one trial: pressure, gripper opening and scale weight against time, with σ and the scale's fit."""
+    from squeezelab.plots import PlotsUnavailable, trial_figure
+
+    target = out if out is not None else Path.cwd() / (trial.stem + ".png")
+    if target.resolve() == trial.resolve():
+        raise typer.BadParameter("the figure would overwrite the trial file", param_hint="--out")
+    try:
+        written = trial_figure(trial, target, discard)
+    except PlotsUnavailable as e:
+        err_console.print(f"[red]{e}[/]", highlight=False)
+        raise typer.Exit(1)
+    except OSError as e:
+        err_console.print(f"[red]cannot write {target}:[/] {e}", highlight=False)
+        raise typer.Exit(1)
+    console.print(f"wrote {written}", highlight=False)
