@@ -69,10 +69,37 @@ def _constant(cfg: Any, speed: float | None = None, **kw: Any) -> Agent:
     return ConstantSpeedAgent(c.speed_mm_s if speed is None else speed)
 
 
+def _teleop(cfg: Any, **kw: Any) -> Agent:
+    from squeezelab.agents.teleop import TeleopAgent
+    return TeleopAgent.from_config(cfg.agents.teleop)
+
+
+def _manual(cfg: Any, **kw: Any) -> Agent:
+    from squeezelab.agents.manual import ManualAgent
+    return ManualAgent()
+
+
+def _act(cfg: Any, checkpoint: Any = None, temporal_ensemble: float | None = None, **kw: Any) -> Agent:
+    """The trained ACT policy; needs ``checkpoint`` (a checkpoint folder or file) and torch."""
+    from squeezelab.config import ConfigError
+
+    if checkpoint is None:
+        raise ConfigError("agent 'act' needs a trained checkpoint: run `squeezelab eval --checkpoint CKPT`")
+    from squeezelab.agents.act.policy import ACTAgent
+
+    a = cfg.agents.act
+    coeff = a.temporal_ensemble_coeff if temporal_ensemble is None else temporal_ensemble
+    return ACTAgent.from_checkpoint(checkpoint, temporal_ensemble_coeff=coeff, precision=a.precision,
+                                    threads=a.threads, compile=a.compile)
+
+
 #: name -> factory(config, **options).  Other issues register here (teleop, manual, act).
 AGENTS: dict[str, Callable[..., Agent]] = {
     "pi": _pi,
     "constant": _constant,
+    "act": _act,
+    "teleop": _teleop,
+    "manual": _manual,
 }
 
 

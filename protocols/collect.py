@@ -131,6 +131,7 @@ class RunStatus:
     setpoint: float = math.nan
     message: str = ""
     results: list[TrialResult] = field(default_factory=list)
+    history: list[State] = field(default_factory=list)    # every state entered, in order
 
 
 class CollectProtocol:
@@ -201,10 +202,13 @@ class CollectProtocol:
         try:
             while state is not State.DONE:
                 self.status.state = state
+                self.status.history.append(state)
                 if self.control.stop_requested and state not in (State.FINISH_TRIAL,):
                     state = await self._stop_safely()
                     continue
                 state = await handlers[state]()
+            self.status.state = State.DONE
+            self.status.history.append(State.DONE)
         finally:
             # Whatever happened, a trial file in progress is finished and kept.
             if self.writer is not None:
@@ -382,17 +386,11 @@ class CollectProtocol:
         return None
 
     async def _mean_pressure(self, seconds: float) -> float:
-        """Mean of the pressure notifications over ``seconds`` (NaN if none arrive)."""
+        """Mean of the pressure notifications that arrive within ``seconds`` (NaN if none)."""
         stream = self.rig.pressure.pressure
-        start = self.clock.now()
-        seen: list[float] = []
-        last_seq = -1
-        while self.clock.now() - start < seconds:
-            s = stream.latest()
-            if s is not None and s.seq != last_seq and s.t >= start:
-                seen.append(s.value)
-                last_seq = s.seq
-            await self.clock.sleep(0.01)
+        stream.drain()
+        await self.clock.sleep(seconds)
+        seen = [s.value for s in stream.drain()]
         return float(np.mean(seen)) if seen else math.nan
 
     async def _close_trial(self, reason: str, detail: str) -> None:
@@ -439,21 +437,28 @@ class CollectProtocol:
         )
 
     async def _recover_from_fault(self) -> None:
-        """Release the squeeze and wait (safely) until every sensor is fresh again."""
+        """Release the squeeze and wait (safely) until every sensor is fresh again.
+
+        After ``protocol.fault_wait_s`` without recovery the run ends (as if
+        Ctrl-C had been pressed), with the reason in the status message."""
         self.status.message = f"fault: {self.stop_detail}; releasing and waiting for the sensors"
         log.warning(self.status.message)
         try:
             await self.gripper.move_to(self.p.grasp_width_mm, 10.0, timeout=5.0)
         except Exception as e:  # noqa: BLE001
             log.error("could not release the squeeze: %s", e)
-        while not self.control.stop_requested:
-            if await self.clock.wait_until(lambda: self.loop._stale() is None, timeout=5.0):
-                return
-            self.status.message = f"waiting: {self.loop._stale()}"
+        if await self.clock.wait_until(lambda: self.control.stop_requested or self.loop._stale() is None,
+                                       timeout=self.p.fault_wait_s, poll=0.25):
+            return
+        self.status.message = f"giving up after {self.p.fault_wait_s:.0f} s: {self.loop._stale()}"
+        log.error(self.status.message)
+        self.control.request_stop("fault")
 
     async def _stop_safely(self) -> State:
-        """Ctrl-C: release the squeeze and end the run (the bottle stays in the fingers)."""
-        self.status.message = "stopping: releasing the squeeze"
+        """Ctrl-C (or a fault that does not clear): release the squeeze and end the
+        run; the bottle stays in the fingers."""
+        if self.control.reason == "interrupted":
+            self.status.message = "stopping: releasing the squeeze"
         try:
             await self.rig.gripper.stop()
             await self.gripper.move_to(self.p.grasp_width_mm, 10.0, timeout=5.0)

@@ -196,8 +196,9 @@ class SchunkCfg(Strict):
     )
     connect_timeout_s: PositiveFloat = 3.0
     max_reacks: int = Field(
-        3, ge=0, description="automatic re-ACKs of a blocked/aborted move in a row before the gripper counts as faulted"
+        3, ge=0, description="automatic re-ACKs of a blocked/aborted move within reack_window_s before a fault"
     )
+    reack_window_s: PositiveFloat = 2.0
     stale_after_s: PositiveFloat = 0.25
 
 
@@ -445,11 +446,120 @@ class SimDevicesCfg(Strict):
     camera: SimCameraDevCfg = SimCameraDevCfg()
 
 
+Span = tuple[float, float]
+
+
+class OperatorModelCfg(Strict):
+    """The simulated teleoperator on the Gello trigger (squeezelab.sim.operator), calibrated
+    to the paper's Teleop set (sigma 126 +- 58 Pa over 42 trials, 40 % below 105 Pa).
+
+    Trigger positions and speeds are in trigger units (0 released .. 1 fully squeezed)."""
+
+    target_flow_g_s: PositiveFloat = Field(1.0, description="the lowest constant stream the operator aims for (g/s)")
+    target_sd: NonNegFloat = Field(0.12, description="log-sd of that aim from trial to trial")
+    break_flow_g_s: PositiveFloat = Field(0.45, description="below this flow the stream breaks into drops")
+    delay_s: NonNegFloat = Field(0.25, description="perception delay: the stream judged is this old (s)")
+    delay_jitter_s: NonNegFloat = Field(0.05, description="sd of that delay from one judgement to the next (s)")
+    judge_sd: NonNegFloat = Field(0.12, description="log-sd of the multiplicative noise on the judged flow")
+    interval_s: Span = Field((0.3, 1.0), description="time between two corrections, uniform in [low, high] (s)")
+    gain_per_g_s: NonNegFloat = Field(0.015, description="size of a correction per g/s of judged error")
+    gain_sd: NonNegFloat = Field(0.3, description="log-sd of one correction's size around gain x error")
+    attention_sd: NonNegFloat = Field(0.4, description="log-sd of the operator's gain from trial to trial")
+    deadband_g_s: NonNegFloat = Field(0.05, description="judged errors smaller than this are left alone (g/s)")
+    max_correction: PositiveFloat = Field(0.03, description="the largest single correction of the finger")
+    rate_prior_per_s: NonNegFloat = Field(0.012, description="steady squeeze speed the operator starts a trial with (1/s)")
+    rate_gain: NonNegFloat = Field(0.004, description="change of that steady speed per g/s of judged error, per correction (1/s)")
+    rate_max_per_s: PositiveFloat = Field(0.1, description="the steady squeeze speed never exceeds this (1/s)")
+    finger_hz: PositiveFloat = Field(3.0, description="natural frequency of the finger on the trigger (Hz)")
+    finger_damping: PositiveFloat = Field(0.55, description="damping ratio of the finger: below 1, every correction overshoots")
+    tremor: NonNegFloat = Field(0.0008, description="amplitude of the physiological tremor")
+    tremor_hz: PositiveFloat = Field(9.0, description="frequency of the tremor (Hz)")
+    drift_sd: NonNegFloat = Field(0.002, description="sd of the slow wander of the finger")
+    drift_tau_s: PositiveFloat = Field(2.0, description="time constant of that wander (s)")
+    start_after_s: NonNegFloat = Field(
+        4.0, description="starts this long after the bottle hangs inverted (the protocol settles 3 s, reads P_rest 0.5 s)")
+    start_jitter_s: NonNegFloat = Field(0.3, description="sd of that start (s)")
+    first_start: Literal["zero", "high"] = Field("zero", description="how the first trial of a run starts; then they alternate")
+    search_rate_per_s: PositiveFloat = Field(0.04, description="from zero flow: squeeze at this speed until a stream shows (1/s)")
+    high_factor: PositiveFloat = Field(1.6, description="from high: squeeze quickly to this multiple of the aimed flow ...")
+    high_rate_per_s: PositiveFloat = Field(0.2, description="... at this trigger speed (1/s) ...")
+    high_hold_s: NonNegFloat = Field(0.4, description="... and hold it this long before backing off (s)")
+    min_trial_s: NonNegFloat = Field(
+        2.0, description="a squeeze shorter than this (the bottle turned back at once: empty) is not a trial")
+
+    @field_validator("interval_s")
+    @classmethod
+    def _interval(cls, v: Span) -> Span:
+        if not 0 < v[0] <= v[1]:
+            raise ValueError("interval_s must be [low, high] with 0 < low <= high")
+        return v
+
+
+class HandModelCfg(Strict):
+    """The simulated people of the manual trials (squeezelab.sim.hand), calibrated to the
+    paper's manual set (34 trials from 5 people; best sigma 105 Pa, some above 1000 Pa).
+
+    A pair ``(best, worst)`` is the value for the most and the least skilled person;
+    each person's skill is drawn from the seed and interpolates between the two.
+    Volumes are the hand's squeeze of the bottle (mL)."""
+
+    rate_hz: PositiveFloat = Field(100.0, description="how often the hand is updated (Hz)")
+    turn_s: PositiveFloat = Field(1.0, description="a person turns the bottle over in this long (s)")
+    reaction_s: Span = Field((0.2, 0.5), description="from the start prompt to the first squeeze (s), best .. worst")
+    target_flow_g_s: Span = Field((2.0, 4.5), description="the flow a person aims for, uniform per person in [low, high] (g/s)")
+    target_sd: NonNegFloat = Field(0.15, description="log-sd of a person's aim from trial to trial")
+    delay_s: Span = Field((0.25, 0.45), description="perception delay (s), best .. worst")
+    judge_sd: Span = Field((0.12, 0.3), description="log-sd of the noise on the judged flow, best .. worst")
+    interval_s: Span = Field((0.5, 1.5), description="time between corrections of the best person, uniform in [low, high] (s)")
+    slowness: Span = Field((1.0, 1.8), description="factor on those intervals, best .. worst (a hand needs more force)")
+    gain_ml_per_g_s: Span = Field((1.4, 2.6), description="squeeze change per g/s of judged error (mL), best .. worst")
+    gain_sd: NonNegFloat = Field(0.35, description="log-sd of one correction's size")
+    min_step_ml: Span = Field((0.4, 1.2), description="the smallest correction a hand makes (mL), best .. worst")
+    rate_gain: NonNegFloat = Field(0.4, description="change of the steady squeeze rate per g/s of error, per correction (mL/s)")
+    rate_prior: Span = Field((0.8, 0.5), description="steady squeeze rate at the start, as a share of the aimed flow, best .. worst")
+    hand_tau_s: Span = Field((0.12, 0.25), description="lag of the hand behind the intended squeeze (s), best .. worst")
+    max_speed_ml_s: Span = Field((25.0, 12.0), description="fastest squeeze or release (mL/s), best .. worst")
+    tremor_ml: Span = Field((0.08, 0.35), description="amplitude of the tremor (mL), best .. worst")
+    tremor_hz: PositiveFloat = Field(8.0, description="frequency of the tremor (Hz)")
+    drift_ml: Span = Field((0.1, 0.5), description="sd of the slow wander of the grip (mL), best .. worst")
+    drift_tau_s: PositiveFloat = Field(1.5, description="time constant of that wander (s)")
+    search_ml_s: PositiveFloat = Field(4.0, description="from zero flow: squeeze at this rate until a stream shows (mL/s)")
+    break_flow_g_s: PositiveFloat = Field(0.45, description="below this flow the stream breaks into drops (g/s)")
+    max_squeeze_ml: PositiveFloat = Field(150.0, description="the most a hand can squeeze out of the bottle's volume (mL)")
+    strategy_best: tuple[float, float, float, float] = Field(
+        (0.8, 0.0, 0.1, 0.1), description="chances of steady, pulsing, ramp, over-squeeze-then-relax for the best person")
+    strategy_worst: tuple[float, float, float, float] = Field(
+        (0.25, 0.3, 0.25, 0.2), description="the same for the least skilled person")
+    pulse_hz: Span = Field((0.6, 1.5), description="pumping frequency of the pulsing strategy, uniform (Hz)")
+    pulse_ml: Span = Field((2.0, 12.0), description="pumping depth, uniform (mL)")
+    ramp_error: Span = Field((0.6, 1.6), description="ramp strategy: the steady rate guessed, as a share of the aimed flow")
+    ramp_interval_s: Span = Field((2.5, 4.0), description="ramp strategy: the rare corrections come this far apart (s)")
+    over_factor: PositiveFloat = Field(2.5, description="over-squeeze: first squeeze to this multiple of the aimed flow ...")
+    over_hold_s: NonNegFloat = Field(0.5, description="... hold it this long, then relax into steady squeezing (s)")
+    fatigue_trial: NonNegFloat = Field(0.5, description="tremor and wander grow by this share over a 10 s trial")
+    fatigue_bottle: NonNegFloat = Field(0.08, description="tremor, wander and slowness grow by this share per trial of the bottle")
+    sag_ml_s: NonNegFloat = Field(0.3, description="a tired grip relaxes at up to this rate, for the person to correct (mL/s)")
+
+    @model_validator(mode="after")
+    def _check(self) -> "HandModelCfg":
+        for name in ("strategy_best", "strategy_worst"):
+            w = getattr(self, name)
+            if any(x < 0 for x in w) or sum(w) <= 0:
+                raise ValueError(f"{name} must be 4 chances >= 0 with a positive sum")
+        for name in ("interval_s", "target_flow_g_s", "pulse_hz", "pulse_ml", "ramp_error", "ramp_interval_s"):
+            lo, hi = getattr(self, name)
+            if not 0 < lo <= hi:
+                raise ValueError(f"{name} must be [low, high] with 0 < low <= high")
+        return self
+
+
 class SimConfig(Strict):
     atmosphere_pa: PositiveFloat = 101325.0
-    dt_max_s: Annotated[float, Field(gt=0, le=0.05)] = 0.01
+    dt_max_s: Annotated[float, Field(gt=0, le=0.05)] = 0.02
     bottle: BottleCfg = BottleCfg()
     devices: SimDevicesCfg = SimDevicesCfg()
+    operator: OperatorModelCfg = OperatorModelCfg()
+    hand: HandModelCfg = HandModelCfg()
 
 
 # ---------------------------------------------------------------------------
@@ -473,6 +583,7 @@ class ProtocolCfg(Strict):
     equalise_s: NonNegFloat = Field(1.5, description="upright wait for the air to equalise")
     empty_threshold_pa: PositiveFloat = Field(100.0, description="inverted - upright below this: empty")
     record_squeeze: bool = Field(True, description="record the squeeze to P_init (negative /time)")
+    fault_wait_s: PositiveFloat = Field(600.0, description="after a fault, wait this long for the sensors, then end the run")
 
     @field_validator("p_init_window_pa")
     @classmethod
@@ -582,10 +693,35 @@ class ACTConfig(Strict):
         return cls(**base)
 
 
+class TeleopConfig(Strict):
+    """Teleoperation: the Gello trigger maps linearly to the opening, released (0) = the loose
+    grasp (protocol.grasp_width_mm), fully squeezed (1) = W_min (safety.w_min_mm)."""
+
+    p_init: Literal["random", "rest"] = Field(
+        "rest", description="rest: no automatic squeeze to P_init -- the operator starts each trial (the paper)")
+    operator: Literal["model", "keyboard"] = Field(
+        "model", description="who squeezes a simulated trigger: the operator model or a person at the keyboard")
+    keyboard_step: Annotated[float, Field(gt=0, le=0.5)] = Field(
+        0.005, description="keyboard operator: trigger change per press of up/down or k/j")
+    keyboard_big_step: Annotated[float, Field(gt=0, le=1)] = Field(
+        0.05, description="keyboard operator: trigger change per press of page up/down or K/J")
+
+
+class ManualConfig(Strict):
+    """Manual trials: people squeeze the instrumented bottle by hand (protocols/manual.py)."""
+
+    trial_s: PositiveFloat = Field(10.0, description="length of one manual trial (s)")
+    people: int = Field(5, ge=1, description="people, each with a full bottle, when --people is not given")
+    poll_s: Annotated[float, Field(gt=0, le=0.5)] = Field(
+        0.05, description="how often the recorder collects the bottle's notifications (s)")
+
+
 class AgentsCfg(Strict):
     pi: PIConfig = PIConfig()
     constant: ConstantConfig = ConstantConfig()
     act: ACTConfig = ACTConfig()
+    teleop: TeleopConfig = TeleopConfig()
+    manual: ManualConfig = ManualConfig()
 
 
 class EpisodesCfg(Strict):

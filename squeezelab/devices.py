@@ -26,7 +26,7 @@ import threading
 from abc import ABC, abstractmethod
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Callable, ClassVar, Generic, Sequence, TypeVar
+from typing import Callable, ClassVar, Generic, NamedTuple, Sequence, TypeVar
 
 import numpy as np
 
@@ -54,8 +54,9 @@ class MissingExtra(DeviceError):
         self.extra = extra
 
 
-@dataclass(frozen=True, slots=True)
-class Sample(Generic[T]):
+class Sample(NamedTuple, Generic[T]):
+    """One sample of a stream (a tuple: cheap to make, hundreds per simulated second)."""
+
     value: T
     t: float      # arrival time on the rig clock (what a real driver measures)
     seq: int      # 0, 1, 2, ... per stream

@@ -168,8 +168,8 @@ class EpisodeWriteError(RuntimeError):
     pass
 
 
-_COLUMNS = {
-    # name: (dtype, per-record shape or None when taken from the record, attribute on StepRecord)
+# Per-step columns: name -> (dtype, per-step shape, attribute of StepRecord)
+_COLUMNS: dict[str, tuple[Any, tuple[int, ...], str]] = {
     TIME: (np.float64, (), "t"),
     PHASE: (np.int8, (), "phase"),
     PRESSURE: (np.float64, (), "pressure"),
@@ -179,22 +179,54 @@ _COLUMNS = {
     TIMING_ACTUAL: (np.float64, (), "actual"),
     TIMING_COMPUTE: (np.float32, (), "compute"),
 }
-_OPTIONAL_COLUMNS = {
+_GRIPPER_COLUMNS = {
     QPOS: (np.float32, (STATE_DIM,), "qpos"),
     ACTION: (np.float32, (1,), "action"),
     AGENT_ACTION: (np.float32, (1,), "agent_action"),
     COMMAND_WIDTH: (np.float32, (), "command_width"),
-    TRIGGER: (np.float32, (), "trigger"),
 }
+_TRIGGER_COLUMNS = {TRIGGER: (np.float32, (), "trigger")}
+_TIME_COLUMNS = (TIME, TIMING_SCHEDULED, TIMING_ACTUAL, SCALE_TIME, BOTTLE_TIME)
+
+
+class _Chunk:
+    """Preallocated column buffers for up to ``n`` steps, filled on the producer side
+    (a few assignments per step) and handed whole to the writer thread."""
+
+    def __init__(self, cols: dict[str, tuple[Any, tuple[int, ...], str]], n: int,
+                 image_shape: tuple[int, int] | None) -> None:
+        self.cols = cols
+        self.data = {name: np.full((n,) + shape, np.nan if np.dtype(dt).kind == "f" else 0, dtype=dt)
+                     for name, (dt, shape, _) in cols.items()}
+        self.images = np.zeros((n,) + tuple(image_shape) + (3,), np.uint8) if image_shape else None
+        self.n = 0
+        self.scale: tuple[list, list, list] = ([], [], [])
+        self.bottle: tuple[list, list] = ([], [])
+
+    def add(self, rec: "StepRecord") -> None:
+        i = self.n
+        for name, (_, _, attr) in self.cols.items():
+            v = getattr(rec, attr)
+            if v is not None:
+                self.data[name][i] = v
+        if self.images is not None and rec.image is not None and rec.image.shape == self.images.shape[1:]:
+            self.images[i] = rec.image
+        self.n = i + 1
+
+    @property
+    def full(self) -> bool:
+        return self.n >= len(next(iter(self.data.values())))
 
 
 class EpisodeWriter:
     """Writes one trial file from a background thread; the control loop never waits on disk.
 
-    ``append``/``add_scale``/``add_pressure`` only put items on a queue.
-    ``finish`` asks the thread to write what is left, set the final
-    attributes, close the file and rename it into place; ``wait`` blocks until
-    that is done (call it through ``asyncio.to_thread``).
+    ``append`` copies a step into preallocated column buffers (cheap);
+    every ``flush_every`` steps the full buffer goes to the writer thread,
+    which appends it to the file.  ``add_scale``/``add_pressure`` ride along
+    with the next chunk.  ``finish`` hands over the rest and asks the thread to
+    set the final attributes, close the file and rename it into place;
+    ``wait`` blocks until that is done (call it through ``asyncio.to_thread``).
     """
 
     def __init__(
@@ -210,35 +242,64 @@ class EpisodeWriter:
         self.path = Path(path)
         self.tmp = self.path.with_name("." + self.path.name + ".partial")
         self.attrs = dict(attrs)
-        self.image_shape = image_shape
+        self.image_shape = tuple(image_shape) if image_shape is not None else None
         self.compression = None if compression == "none" else compression
-        self.flush_every = flush_every
+        self.flush_every = max(1, int(flush_every))
         self.with_gripper = with_gripper
         self.with_trigger = with_trigger
+        cols = dict(_COLUMNS)
+        if with_gripper:
+            cols.update(_GRIPPER_COLUMNS)
+        if with_trigger:
+            cols.update(_TRIGGER_COLUMNS)
+        self._cols = cols
+        self._chunk = self._new_chunk()
+        self.appended = 0
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._done = threading.Event()
+        self._finished = False
         self.error: BaseException | None = None
-        self.steps = 0
+        self.steps = 0          # steps written to the file (writer thread)
+        self._ds: dict[str, h5py.Dataset] = {}
         self._thread = threading.Thread(target=self._run, name=f"writer-{self.path.name}", daemon=True)
         self._thread.start()
 
+    def _new_chunk(self) -> _Chunk:
+        return _Chunk(self._cols, self.flush_every, self.image_shape)
+
     # -- producer side (event loop) -------------------------------------------
     def append(self, rec: StepRecord) -> None:
-        self._q.put(("step", rec))
+        if self._finished:
+            raise EpisodeWriteError(f"{self.path.name}: append after finish")
+        self._chunk.add(rec)
+        self.appended += 1
+        if self._chunk.full:
+            self._hand_over()
 
     def add_scale(self, times: Sequence[float], grams: Sequence[float], stable: Sequence[bool]) -> None:
-        if len(times):
-            self._q.put(("scale", (list(times), list(grams), list(stable))))
+        t, g, s = self._chunk.scale
+        t.extend(times)
+        g.extend(grams)
+        s.extend(stable)
 
     def add_pressure(self, times: Sequence[float], pascal: Sequence[float]) -> None:
-        if len(times):
-            self._q.put(("bottle", (list(times), list(pascal))))
+        t, p = self._chunk.bottle
+        t.extend(times)
+        p.extend(pascal)
+
+    def _hand_over(self) -> None:
+        self._q.put(("chunk", self._chunk))
+        self._chunk = self._new_chunk()
 
     def finish(self, stop_reason: str, complete: bool, t_origin: float = 0.0, **attrs: Any) -> None:
         """Close the trial.  Records carry raw clock times; ``t_origin`` (the clock
         time regulation started) is subtracted from every time dataset."""
         if stop_reason not in STOP_REASONS:
             raise ValueError(f"unknown stop reason {stop_reason!r}")
+        if self._finished:
+            return
+        self._finished = True
+        self._hand_over()
         self._q.put(("finish", (stop_reason, bool(complete), float(t_origin), attrs)))
 
     def wait(self, timeout: float | None = 60.0) -> Path:
@@ -259,22 +320,12 @@ class EpisodeWriter:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             f = h5py.File(self.tmp, "w", libver="latest")
             self._init_file(f)
-            steps: list[StepRecord] = []
-            rows: dict[tuple[str, ...], list[list]] = {}
             while True:
                 kind, item = self._q.get()
-                if kind == "step":
-                    steps.append(item)
-                    if len(steps) >= self.flush_every:
-                        self._flush(f, steps, rows)
-                        steps, rows = [], {}
-                elif kind == "scale" or kind == "bottle":
-                    names = (SCALE_TIME, SCALE_WEIGHT, SCALE_STABLE) if kind == "scale" else (BOTTLE_TIME, BOTTLE_PRESSURE)
-                    buf = rows.setdefault(names, [[] for _ in names])
-                    for col, vals in zip(buf, item):
-                        col.extend(vals)
+                if kind == "chunk":
+                    self._write_chunk(item)
+                    f.flush()
                 elif kind == "finish":
-                    self._flush(f, steps, rows)
                     stop_reason, complete, t_origin, attrs = item
                     self._finalise(f, stop_reason, complete, t_origin, attrs)
                     f.close()
@@ -293,12 +344,6 @@ class EpisodeWriter:
         finally:
             self._done.set()
 
-    def _flush(self, f: h5py.File, steps: list[StepRecord], rows: dict[tuple[str, ...], list[list]]) -> None:
-        self._write_steps(steps)
-        for names, cols in rows.items():
-            self._append_rows(names, cols)
-        f.flush()
-
     def _init_file(self, f: h5py.File) -> None:
         root = f
         for k, v in self.attrs.items():
@@ -309,15 +354,7 @@ class EpisodeWriter:
         root.attrs["stop_reason"] = "interrupted"
         root.attrs["qpos_names"] = json.dumps(QPOS_NAMES)
         root.attrs["age_names"] = json.dumps(AGE_NAMES)
-        cols = dict(_COLUMNS)
-        if self.with_gripper:
-            for k in (QPOS, ACTION, AGENT_ACTION, COMMAND_WIDTH):
-                cols[k] = _OPTIONAL_COLUMNS[k]
-        if self.with_trigger:
-            cols[TRIGGER] = _OPTIONAL_COLUMNS[TRIGGER]
-        self._cols = cols
-        self._ds: dict[str, h5py.Dataset] = {}
-        for name, (dtype, shape, _) in cols.items():
+        for name, (dtype, shape, _) in self._cols.items():
             self._ds[name] = f.create_dataset(name, shape=(0,) + shape, maxshape=(None,) + shape, dtype=dtype,
                                               chunks=(256,) + shape)
         if self.image_shape is not None:
@@ -330,27 +367,21 @@ class EpisodeWriter:
                             (BOTTLE_TIME, np.float64), (BOTTLE_PRESSURE, np.float64)):
             self._ds[name] = f.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dtype, chunks=(1024,))
 
-    def _write_steps(self, buf: list[StepRecord]) -> None:
-        if not buf:
-            return
-        n0 = self.steps
-        n1 = n0 + len(buf)
-        for name, (dtype, shape, attr) in self._cols.items():
-            vals = [getattr(r, attr) for r in buf]
-            arr = np.asarray([np.full(shape, np.nan) if v is None else v for v in vals], dtype=dtype)
-            arr = arr.reshape((len(buf),) + shape)
-            ds = self._ds[name]
-            ds.resize((n1,) + shape)
-            ds[n0:n1] = arr
-        if self.image_shape is not None:
-            h, w = self.image_shape
-            blank = np.zeros((h, w, 3), np.uint8)
-            frames = np.stack([r.image if r.image is not None and r.image.shape == (h, w, 3) else blank
-                               for r in buf])
-            ds = self._ds[IMAGES]
-            ds.resize((n1, h, w, 3))
-            ds[n0:n1] = frames
-        self.steps = n1
+    def _write_chunk(self, c: _Chunk) -> None:
+        n = c.n
+        if n:
+            n0, n1 = self.steps, self.steps + n
+            for name, arr in c.data.items():
+                ds = self._ds[name]
+                ds.resize((n1,) + arr.shape[1:])
+                ds[n0:n1] = arr[:n]
+            if c.images is not None:
+                ds = self._ds[IMAGES]
+                ds.resize((n1,) + c.images.shape[1:])
+                ds[n0:n1] = c.images[:n]
+            self.steps = n1
+        self._append_rows((SCALE_TIME, SCALE_WEIGHT, SCALE_STABLE), c.scale)
+        self._append_rows((BOTTLE_TIME, BOTTLE_PRESSURE), c.bottle)
 
     def _append_rows(self, names: Sequence[str], cols: Sequence[list]) -> None:
         if not cols[0]:
@@ -366,7 +397,7 @@ class EpisodeWriter:
     def _finalise(self, f: h5py.File, stop_reason: str, complete: bool, t_origin: float,
                   attrs: dict[str, Any]) -> None:
         if t_origin:
-            for name in (TIME, TIMING_SCHEDULED, TIMING_ACTUAL, SCALE_TIME, BOTTLE_TIME):
+            for name in _TIME_COLUMNS:
                 if name in f and f[name].shape[0]:
                     f[name][...] = f[name][...] - t_origin
         f.attrs["t_origin"] = t_origin
@@ -436,8 +467,12 @@ def _decode_attr(v: Any) -> Any:
     return v
 
 
-def read_attrs(f: h5py.File) -> dict[str, Any]:
-    return {k: _decode_attr(v) for k, v in f.attrs.items()}
+def read_attrs(f: h5py.File, names: Iterable[str] | None = None) -> dict[str, Any]:
+    """The root attributes, decoded; only ``names`` (those present) when given."""
+    if names is None:
+        return {k: _decode_attr(v) for k, v in f.attrs.items()}
+    a = f.attrs
+    return {k: _decode_attr(a[k]) for k in dict.fromkeys(names) if k in a}
 
 
 def open_episode(path: str | Path) -> h5py.File:
@@ -449,16 +484,18 @@ def open_episode(path: str | Path) -> h5py.File:
         raise EpisodeError(f"{path}: no such file") from None
     except OSError as e:
         msg = str(e)
-        reason = "truncated or corrupt HDF5 file" if "truncated" in msg or "signature" in msg.lower() \
-            else "not an HDF5 file" if "file signature not found" in msg else f"unreadable ({msg.splitlines()[0]})"
+        reason = "not an HDF5 file" if "file signature not found" in msg \
+            else "truncated or corrupt HDF5 file" if "truncated" in msg or "signature" in msg.lower() \
+            else f"unreadable ({msg.splitlines()[0]})"
         raise EpisodeError(f"{path}: {reason}") from None
     return f
 
 
 def _need(f: h5py.File, name: str, path: Path) -> h5py.Dataset:
-    if name not in f:
-        raise EpisodeError(f"{path}: missing /{name}")
-    obj = f[name]
+    try:                    # one lookup, not `in` then `[]`: it shows when reading many files
+        obj = f[name]
+    except KeyError:
+        raise EpisodeError(f"{path}: missing /{name}") from None
     if not isinstance(obj, h5py.Dataset):
         raise EpisodeError(f"{path}: /{name} is not a dataset")
     return obj
@@ -470,16 +507,24 @@ def read_episode(
     images: bool = False,
     gripper: bool = True,
     extra: Iterable[str] = (),
+    attrs: Iterable[str] | None = None,
+    phase: bool = True,
 ) -> Episode:
     """Read one trial.  Only pressure, time and scale are required; ``images``
     and ``gripper`` data are read when asked for and present.
+
+    ``attrs`` limits the root attributes read to those names (plus the required
+    ``agent``, ``complete``, ``schema_version``); ``phase=False`` skips ``/phase``.
+    Both exist for readers of many files (``squeezelab score``): each attribute
+    read costs about a tenth of a millisecond.
 
     Raises :class:`EpisodeError` (path + reason) for anything malformed.
     """
     path = Path(path)
     f = open_episode(path)
     try:
-        attrs = read_attrs(f)
+        wanted = None if attrs is None else ("agent", "complete", "schema_version", *attrs)
+        attrs = read_attrs(f, wanted)
         missing = [a for a in ("agent", "complete", "schema_version") if a not in attrs]
         if missing:
             raise EpisodeError(f"{path}: missing attribute(s) {', '.join(missing)}")
@@ -495,7 +540,7 @@ def read_episode(
         if st.shape != sw.shape:
             raise EpisodeError(f"{path}: /{SCALE_TIME} and /{SCALE_WEIGHT} lengths differ")
         ep = Episode(path=path, attrs=attrs, time=t, pressure=p, scale_time=st, scale_weight=sw)
-        if PHASE in f:
+        if phase and PHASE in f:
             ep.phase = f[PHASE][...]
         if gripper and QPOS in f and ACTION in f:
             ep.qpos = np.asarray(f[QPOS][...], dtype=np.float32)

@@ -96,9 +96,9 @@ def histogram_figure(report: ScoreReport, width: float = BIN_WIDTH_PA, cap: floa
                            label=f"paper {g.paper.label}: best {g.paper.best:.0f} Pa")
         ax.set_ylabel("trials")
         ax.set_title(f"{g.key}  (n = {g.n}, best {g.min:.0f} Pa)", fontsize=10, loc="left")
-        ax.legend(loc="upper right", fontsize=8, frameon=False)
         top = max(int(counts.max()), 1)
-        ax.set_ylim(0, top * 1.25)
+        ax.set_ylim(0, top * 1.6)                    # headroom for the legend above the bars
+        ax.legend(loc="upper center", fontsize=8, frameon=False, ncols=2)
         ax.yaxis.get_major_locator().set_params(integer=True)
     step = 2 * width if cap / width <= 20 else 4 * width
     ticks = [float(x) for x in np.arange(0, cap - width / 2, step)] + [cap + width / 2.0]
@@ -171,7 +171,7 @@ def trial_plot(path: str | Path, discard: float = DISCARD_S) -> Any:
                float(np.nanmin(ep.scale_time)) if len(ep.scale_time) else 0.0, 0.0)
     for a in axes:
         a.axvspan(t_lo, discard, color="grey", alpha=0.18, linewidth=0)
-    axes[0].text(discard, 1.02, f" first {discard:g} s discarded", transform=axes[0].get_xaxis_transform(),
+    axes[0].text(discard, 1.02, f"t < {discard:g} s discarded ", transform=axes[0].get_xaxis_transform(),
                  ha="right", va="bottom", fontsize=7, color="dimgrey")
 
     status = "" if ep.complete else f", incomplete ({ep.stop_reason})"

@@ -14,7 +14,7 @@ import asyncio
 import importlib
 import logging
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 from squeezelab.clock import Clock
 from squeezelab.config import Config
@@ -67,10 +67,11 @@ class Rig:
     cfg: Config
     clock: Clock
     pressure: PressureSensor
-    scale: Scale
-    tactile: Tactile
-    gripper: Gripper
-    arm: Arm
+    # None only in a rig built for a protocol that does not need them (``build_rig(kinds=...)``).
+    scale: Scale | None = None
+    tactile: Tactile | None = None
+    gripper: Gripper | None = None
+    arm: Arm | None = None
     camera: Camera | None = None
     trigger: Trigger | None = None
     engine: Any = None          # SimEngine when any device is simulated
@@ -132,23 +133,45 @@ class Rig:
                 log.warning("disconnecting the %s failed: %s", kind, e)
 
 
-def build_rig(cfg: Config, clock: Clock, seed: int | None = None, *, trigger: bool = False) -> Rig:
-    """Build (not connect) the rig the config describes."""
+#: What the robot protocol needs; the camera and the trigger come when configured (and asked for).
+ROBOT_KINDS = ("pressure", "scale", "tactile", "gripper", "arm")
+
+
+def build_rig(cfg: Config, clock: Clock, seed: int | None = None, *, trigger: bool = False,
+              kinds: Iterable[str] | None = None) -> Rig:
+    """Build (not connect) the rig the config describes.
+
+    ``kinds`` builds only those devices, for a protocol that needs fewer
+    (the manual trials need only ``("pressure",)``); each one named must be
+    configured.  ``None`` builds the robot rig: every configured device, the
+    trigger only when ``trigger`` is true.
+    """
     drivers = cfg.rig.drivers()
+    if kinds is None:
+        wanted = {k for k in KINDS if k != "trigger" or trigger}
+        required: tuple[str, ...] = ROBOT_KINDS
+    else:
+        wanted = set(kinds)
+        unknown = wanted - set(KINDS)
+        if unknown:
+            raise DeviceError(f"no device kind {', '.join(sorted(unknown))} (known: {', '.join(KINDS)})")
+        if "pressure" not in wanted:
+            raise DeviceError("every rig needs the pressure sensor (the instrumented bottle)")
+        required = tuple(k for k in KINDS if k in wanted)
     engine = None
-    if any(d == "sim" for d in drivers.values()):
+    if any(drivers[k] == "sim" for k in wanted):
         from squeezelab.sim.engine import SimEngine
 
         engine = SimEngine(cfg, clock, cfg.seed if seed is None else seed)
     made: dict[str, Device | None] = {}
     for kind in KINDS:
         driver = drivers[kind]
-        if driver == "none" or (kind == "trigger" and not trigger):
+        if driver == "none" or kind not in wanted:
             made[kind] = None
             continue
         factory = _load(kind, driver)
         made[kind] = factory(cfg, clock, engine if driver == "sim" else None)
-    for kind in ("pressure", "scale", "tactile", "gripper", "arm"):
+    for kind in required:
         if made[kind] is None:
             raise DeviceError(f"the rig needs a {kind}")
     from squeezelab.assistant import ConsoleAssistant, SimAssistant
@@ -159,7 +182,7 @@ def build_rig(cfg: Config, clock: Clock, seed: int | None = None, *, trigger: bo
     else:
         assistant = ConsoleAssistant()
     rig = Rig(cfg=cfg, clock=clock, engine=engine, assistant=assistant, **made)  # type: ignore[arg-type]
-    if engine is not None and drivers["gripper"] != "sim":
+    if engine is not None and made["gripper"] is not None and drivers["gripper"] != "sim":
         g = rig.gripper
 
         def width() -> float | None:

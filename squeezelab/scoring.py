@@ -82,6 +82,9 @@ PARTIAL_GLOB = ".episode_*.hdf5.partial"
 # a time from ranks instead of holding an n_A x n_B comparison matrix in memory.
 _MATRIX_PAIRS_MAX = 4_000_000
 
+# The root attributes score reads (read_episode adds agent, complete, schema_version).
+_ATTRS = ("stop_reason", "trial", "bottle", TRAINED_ON)
+
 
 # ---------------------------------------------------------------------------
 # One trial
@@ -165,7 +168,7 @@ def _opt_str(v: Any) -> str | None:
     if v is None:
         return None
     s = str(v).strip()
-    return None if s in ("", "null", "None") else s
+    return None if s in ("", "null", "None", "?") else s
 
 
 def _opt_int(v: Any) -> int | None:
@@ -184,7 +187,7 @@ def score_trial(path: str | Path, discard: float = DISCARD_S, dataset: str | Non
     path = Path(path)
     ds = dataset if dataset is not None else str(path.parent)
     try:
-        ep = read_episode(path, gripper=False)
+        ep = read_episode(path, gripper=False, phase=False, attrs=_ATTRS)
     except EpisodeError as e:
         return LeftOut(str(path), ds, "unreadable", _strip_path(str(e), path))
     except Exception as e:  # noqa: BLE001 - a bad file must never stop the run
@@ -336,8 +339,8 @@ def bootstrap_auc(a: Sequence[float], b: Sequence[float], reps: int = BOOTSTRAP_
     rng = np.random.default_rng(seed)
     if na * nb <= matrix_pairs_max:
         k = (a[:, None] < b[None, :]).astype(np.float64) + 0.5 * (a[:, None] == b[None, :])
-        wa = rng.multinomial(na, np.full(na, 1.0 / na), size=reps).astype(np.float64)
-        wb = rng.multinomial(nb, np.full(nb, 1.0 / nb), size=reps).astype(np.float64)
+        wa = _resample_counts(rng, na, reps)
+        wb = _resample_counts(rng, nb, reps)
         stats = np.einsum("ri,ri->r", wa @ k, wb) / (na * nb)
     else:
         stats = np.empty(reps)
@@ -348,6 +351,13 @@ def bootstrap_auc(a: Sequence[float], b: Sequence[float], reps: int = BOOTSTRAP_
     tail = (1.0 - level) / 2.0
     lo, hi = np.quantile(stats, [tail, 1.0 - tail])
     return (float(lo), float(hi))
+
+
+def _resample_counts(rng: np.random.Generator, n: int, reps: int) -> np.ndarray:
+    """(reps, n) float array: how often each of n items is drawn in each of ``reps``
+    resamples of size n with replacement."""
+    idx = rng.integers(0, n, (reps, n)) + n * np.arange(reps)[:, None]
+    return np.bincount(idx.ravel(), minlength=reps * n).reshape(reps, n).astype(np.float64)
 
 
 def histogram(scores: Sequence[float], width: float = BIN_WIDTH_PA, cap: float = BIN_CAP_PA) -> tuple[np.ndarray, np.ndarray]:

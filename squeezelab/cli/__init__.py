@@ -13,6 +13,7 @@ import sys
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 app = typer.Typer(
     name="squeezelab",
@@ -36,7 +37,7 @@ def _register() -> None:
     from squeezelab.cli import collect, config_cmd, sim_cmd  # noqa: F401
     import importlib
 
-    for optional in ("score", "train", "devices", "teleop", "reproduce"):
+    for optional in ("score", "train", "devices", "teleop", "reproduce", "trigger"):
         try:
             importlib.import_module(f"squeezelab.cli.{optional}")
         except ModuleNotFoundError as e:
@@ -57,15 +58,15 @@ def main(argv: list[str] | None = None) -> int:
         code = e.code
         return code if isinstance(code, int) else (0 if code is None else 1)
     except ConfigError as e:
-        err_console.print(f"[red]config error:[/] {e}", highlight=False)
+        err_console.print(f"[red]config error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
         return 2
     except DeviceError as e:
-        err_console.print(f"[red]device error:[/] {e}", highlight=False)
+        err_console.print(f"[red]device error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
         if e.hint:
-            err_console.print(f"  hint: {e.hint}", highlight=False)
+            err_console.print(f"  hint: {escape(e.hint)}", highlight=False, soft_wrap=True)
         return 1
     except EpisodeError as e:
-        err_console.print(f"[red]data error:[/] {e}", highlight=False)
+        err_console.print(f"[red]data error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
         return 1
     except KeyboardInterrupt:
         err_console.print("interrupted")

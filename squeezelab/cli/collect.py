@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import sys
 from pathlib import Path
 from typing import Optional
 
@@ -34,10 +35,18 @@ def collect(
     seed: Optional[int] = typer.Option(None, "--seed", help="random seed (simulator, P_init draws)"),
     realtime: bool = typer.Option(False, "--realtime", help="pace the simulated rig at wall-clock speed"),
     speed: Optional[float] = typer.Option(None, "--speed", help="closing speed for --agent constant (mm/s)"),
+    operator: Optional[str] = typer.Option(
+        None, "--operator", help="--agent teleop on the simulated trigger: model (default) | keyboard (you, in real time)"),
+    people: Optional[int] = typer.Option(
+        None, "--people", min=1, help="--agent manual: people, each with a full bottle squeezed until empty (default 5)"),
     set_: list[str] = typer.Option([], "--set", help="override a config value: section.key=value (repeatable)"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no live display"),
 ) -> int:
-    """Collect demonstrations: grasp, invert, squeeze to P_init, regulate at 15 Hz, stop at 25 g or W_min."""
+    """Collect demonstrations: grasp, invert, squeeze to P_init, regulate at 15 Hz, stop at 25 g or W_min.
+
+    --agent teleop: the Gello trigger drives the gripper (on the simulated rig the operator
+    model squeezes it, or you with --operator keyboard).  --agent manual: people squeeze the
+    bottle by hand, 10 s trials until each person's bottle is empty; only the pressure is recorded."""
     from squeezelab.agents.base import AGENTS, make_agent
     from squeezelab.display import summary_table
     from squeezelab.session import run_collection
@@ -49,16 +58,52 @@ def collect(
         raise typer.BadParameter("--speed is for --agent constant", param_hint="--speed")
     if speed is not None and (not math.isfinite(speed) or speed < 0):
         raise typer.BadParameter("must be a finite speed >= 0 mm/s", param_hint="--speed")
+    if operator is not None and agent != "teleop":
+        raise typer.BadParameter("--operator is for --agent teleop", param_hint="--operator")
+    if operator is not None and operator not in OPERATORS:
+        raise typer.BadParameter(f"unknown operator {operator!r} (choose from {', '.join(OPERATORS)})",
+                                 param_hint="--operator")
+    if people is not None and agent != "manual":
+        raise typer.BadParameter("--people is for --agent manual", param_hint="--people")
+    if agent == "manual" and bottles is not None:
+        raise typer.BadParameter("manual trials run each person's bottle until it is empty: give --people",
+                                 param_hint="--bottles")
     cfg = config_with_flags(config, seed, realtime, set_)
+    if agent == "manual":
+        return _collect_manual(cfg, out, people=people, trials=trials, quiet=quiet)
     if trials is None and bottles is None:
         trials = 10
     a = make_agent(agent, cfg, speed=speed)
     p_init_mode = cfg.agents.constant.p_init if agent == "constant" else None
-    attrs = {"speed_mm_s": a.speed} if agent == "constant" else {}
-    outcome = asyncio.run(run_collection(
-        cfg, a, out, trials=trials, bottles=bottles, console=console, live=not quiet,
-        agent_attrs=attrs, p_init_mode=p_init_mode,
-    ))
+    attrs: dict = {"speed_mm_s": a.speed} if agent == "constant" else {}
+    setup = None
+    keyboard = None
+    live = not quiet
+    if agent == "teleop":
+        p_init_mode = cfg.agents.teleop.p_init
+        op = _teleop_operator(cfg, operator)
+        attrs["operator"] = op
+        if op == "keyboard":
+            # A person at the keyboard squeezes in real time, watching the keyboard's own live view.
+            cfg = config_with_flags(config, seed, True, set_)
+            from squeezelab.sim.keyboard import KeyboardOperator
+
+            keyboard = KeyboardOperator(cfg, console)
+            setup = keyboard.attach
+            live = False
+        elif op == "model":
+            from squeezelab.sim.operator import plug_operator
+
+            def setup(rig) -> None:  # noqa: F811 - the simulated operator squeezes the simulated trigger
+                plug_operator(rig, cfg.sim.operator)
+    try:
+        outcome = asyncio.run(run_collection(
+            cfg, a, out, trials=trials, bottles=bottles, console=console, live=live,
+            agent_attrs=attrs, p_init_mode=p_init_mode, needs_trigger=agent == "teleop", setup=setup,
+        ))
+    finally:
+        if keyboard is not None:
+            keyboard.close()
     results = outcome.status.results
     console.print(summary_table(results, title=f"{agent}: {len(results)} trial(s) in {out}"))
     sig = np.array([r.sigma_pa for r in results if r.complete and math.isfinite(r.sigma_pa)])
@@ -68,3 +113,70 @@ def collect(
     if outcome.interrupted:
         console.print("[yellow]interrupted: the trial in progress was kept with complete = False[/]")
     return 0
+
+
+OPERATORS = ("model", "keyboard")
+
+
+def _teleop_operator(cfg, operator: Optional[str]) -> str:
+    """Who squeezes the trigger: ``model`` / ``keyboard`` on the simulated trigger, ``person`` on a real one."""
+    driver = cfg.rig.trigger.driver
+    if driver == "none":
+        raise typer.BadParameter("--agent teleop needs a trigger, but rig.trigger.driver = 'none'", param_hint="--agent")
+    if driver != "sim":
+        if operator is not None:
+            raise typer.BadParameter(
+                f"--operator drives the simulated trigger; this rig's trigger is the real {driver!r} (you squeeze it)",
+                param_hint="--operator")
+        return "person"
+    op = operator or cfg.agents.teleop.operator
+    if op == "keyboard" and not (sys.stdin.isatty() and sys.stdout.isatty()):
+        raise typer.BadParameter("--operator keyboard needs a terminal (stdin and stdout are not a TTY)",
+                                 param_hint="--operator")
+    return op
+
+
+def _collect_manual(cfg, out: Path, *, people: Optional[int], trials: Optional[int], quiet: bool) -> int:
+    """``--agent manual``: each person squeezes a full bottle by hand in 10 s trials until it is empty."""
+    from squeezelab.display import summary_table
+    from squeezelab.protocols.manual import run_manual
+
+    n_people = people if people is not None else cfg.agents.manual.people
+    setup = None
+    if cfg.rig.pressure.driver == "sim":
+        from squeezelab.sim.hand import plug_people
+
+        def setup(rig) -> None:  # the simulated people squeeze the simulated bottle
+            plug_people(rig, cfg.sim.hand)
+    outcome = asyncio.run(run_manual(cfg, out, people=n_people, trials=trials, console=console, live=not quiet,
+                                     setup=setup))
+    results = outcome.status.results
+    console.print(summary_table(results, title=f"manual: {len(results)} trial(s) from {n_people} people in {out}"))
+    console.print(manual_table(results))
+    sig = np.array([r.sigma_pa for r in results if r.complete and math.isfinite(r.sigma_pa)])
+    if len(sig):
+        console.print(f"σ over complete trials: {sig.mean():.0f} ± {sig.std(ddof=1) if len(sig) > 1 else 0:.0f} Pa "
+                      f"(n = {len(sig)}, best {sig.min():.0f}, worst {sig.max():.0f}, "
+                      f"{int((sig > 1000).sum())} above 1000 Pa); simulated {outcome.sim_seconds:.0f} s")
+    if outcome.interrupted:
+        console.print("[yellow]interrupted: the trial in progress was kept with complete = False[/]")
+    return 0
+
+
+def manual_table(results):
+    """Per person: trials, mean, best and worst σ of the complete trials."""
+    from rich.table import Table
+
+    t = Table(title="manual trials per person")
+    for col in ("person", "trials", "σ mean Pa", "best", "worst", "> 1000 Pa"):
+        t.add_column(col, justify="right")
+    by: dict[int, list[float]] = {}
+    for r in results:
+        by.setdefault(r.bottle, [])
+        if r.complete and math.isfinite(r.sigma_pa):
+            by[r.bottle].append(r.sigma_pa)
+    for person, sig in sorted(by.items()):
+        a = np.array(sig)
+        t.add_row(str(person), str(len(a)), f"{a.mean():.0f}" if len(a) else "—", f"{a.min():.0f}" if len(a) else "—",
+                  f"{a.max():.0f}" if len(a) else "—", str(int((a > 1000).sum())))
+    return t

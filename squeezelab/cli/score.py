@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from squeezelab.cli import app, console, err_console
@@ -48,8 +49,8 @@ def _trials_table(report: ScoreReport) -> Table:
                        ("fit RMSE g", "right"), ("duration s", "right"), ("stop", "left")):
         t.add_column(name, justify=just)
     for s in report.trials:
-        t.add_row(s.group(report.by), s.path, _f(s.sigma_pa), _f(s.flow_g_s, ".2f"), _f(s.rmse_g, ".2f"),
-                  _f(s.duration_s, ".1f"), s.stop_reason)
+        t.add_row(escape(s.group(report.by)), escape(s.path), _f(s.sigma_pa), _f(s.flow_g_s, ".2f"), _f(s.rmse_g, ".2f"),
+                  _f(s.duration_s, ".1f"), escape(s.stop_reason))
     return t
 
 
@@ -61,7 +62,7 @@ def _groups_table(report: ScoreReport) -> Table:
     for g in report.groups:
         left = ", ".join(f"{v} {k}" for k, v in g.left_out.items() if v) or "none"
         mean_sd = "—" if g.n == 0 else f"{_f(g.mean)} ± {_f(g.sd)}"
-        t.add_row(g.key, str(g.n), mean_sd, _f(g.min), _f(g.median), _f(g.max), left)
+        t.add_row(escape(g.key), str(g.n), mean_sd, _f(g.min), _f(g.median), _f(g.max), left)
         if g.paper is not None:
             p = g.paper
             ms = f"{p.mean:.0f} ± {p.sd:.0f}" if p.mean is not None and p.sd is not None else "—"
@@ -82,7 +83,7 @@ def _pairs_table(report: ScoreReport) -> Table:
     for c in cols:
         t.add_column(c, justify="left" if c in ("A", "B") else "right")
     for p in report.pairs:
-        row = [p.a, p.b, _pct(p.gaussian_p), _pct(p.auc), f"{_pct(p.auc_lo)} – {_pct(p.auc_hi)}"]
+        row = [escape(p.a), escape(p.b), _pct(p.gaussian_p), _pct(p.auc), f"{_pct(p.auc_lo)} – {_pct(p.auc_hi)}"]
         if report.reference:
             row.append(_pct(p.paper_p))
         t.add_row(*row)
@@ -97,7 +98,7 @@ def _beats_table(report: ScoreReport) -> Table:
     for c in cols:
         t.add_column(c, justify="right" if c in ("that best Pa", "share", "paper") else "left")
     for b in report.beats_best:
-        row = [b.group, b.other, _f(b.other_best), f"{_pct(b.share)} ({b.count}/{b.n})"]
+        row = [escape(b.group), escape(b.other), _f(b.other_best), f"{_pct(b.share)} ({b.count}/{b.n})"]
         if report.reference:
             row.append(_pct(b.paper_share))
         t.add_row(*row)
@@ -157,12 +158,12 @@ def score(
         try:
             out = score_histograms(report, plot)
         except PlotsUnavailable as e:
-            err_console.print(f"[yellow]--plot skipped:[/] {e}", highlight=False)
+            err_console.print(f"[yellow]--plot skipped:[/] {escape(str(e))}", highlight=False)
         except OSError as e:
-            err_console.print(f"[red]--plot failed:[/] cannot write {plot}: {e}", highlight=False)
+            err_console.print(f"[red]--plot failed:[/] cannot write {escape(str(plot))}: {escape(str(e))}", highlight=False)
             raise typer.Exit(1)
         else:
-            (err_console if as_json else console).print(f"wrote {out}", highlight=False)
+            (err_console if as_json else console).print(f"wrote {out}", highlight=False, markup=False, soft_wrap=True)
     if not report.trials:
         n = len(report.left_out)
         err_console.print(f"[red]nothing could be scored[/] ({n} trial file(s) left out, "
@@ -187,9 +188,9 @@ def plot_trial(
     try:
         written = trial_figure(trial, target, discard)
     except PlotsUnavailable as e:
-        err_console.print(f"[red]{e}[/]", highlight=False)
+        err_console.print(str(e), style="red", markup=False, highlight=False)
         raise typer.Exit(1)
     except OSError as e:
-        err_console.print(f"[red]cannot write {target}:[/] {e}", highlight=False)
+        err_console.print(f"[red]cannot write {escape(str(target))}:[/] {escape(str(e))}", highlight=False)
         raise typer.Exit(1)
-    console.print(f"wrote {written}", highlight=False)
+    console.print(f"wrote {written}", highlight=False, markup=False, soft_wrap=True)

@@ -78,7 +78,7 @@ class SimPressure(PressureSensor):
         super().__init__(clock, cfg.rig.pressure.stale_after_s)
         self.c = cfg.sim.devices.pressure
         self.engine = engine
-        self.rng = engine.rng("pressure")
+        self.rng = engine.randoms("pressure")
         self._measure_t = math.inf
         self._arrive_t = -math.inf
         engine.add(self)
@@ -94,7 +94,7 @@ class SimPressure(PressureSensor):
     def _schedule(self) -> float:
         """The next notification: measured at ``_measure_t``, arriving a latency later (in order)."""
         c = self.c
-        lat = max(0.001, c.latency_s + c.latency_jitter_s * float(self.rng.standard_normal()))
+        lat = max(0.001, c.latency_s + c.latency_jitter_s * self.rng.normal())
         self._arrive_t = max(self._measure_t + lat, self._arrive_t + 1e-4)
         return self._arrive_t
 
@@ -102,11 +102,11 @@ class SimPressure(PressureSensor):
         c = self.c
         if self.rng.random() >= c.drop_prob:
             p = self.engine.world.pressure_at(self._measure_t) + c.offset_pa \
-                + c.noise_pa * float(self.rng.standard_normal())
+                + c.noise_pa * self.rng.normal()
             if c.quantum_pa > 0:
                 p = round(p / c.quantum_pa) * c.quantum_pa
             self.pressure.publish(p, t)
-        self._measure_t += 1.0 / c.rate_hz * (1.0 + c.rate_jitter * float(self.rng.uniform(-1, 1)))
+        self._measure_t += 1.0 / c.rate_hz * (1.0 + c.rate_jitter * self.rng.uniform(-1, 1))
         return self._schedule()
 
 
@@ -119,7 +119,7 @@ class SimScale(Scale):
         super().__init__(clock, cfg.rig.scale.stale_after_s)
         self.c = cfg.sim.devices.scale
         self.engine = engine
-        self.rng = engine.rng("scale")
+        self.rng = engine.randoms("scale")
         self._filtered = 0.0
         self._last_t: float | None = None
         self._last_shown = 0.0
@@ -149,7 +149,7 @@ class SimScale(Scale):
             self._last_t = t
             k = 1.0 - math.exp(-dt / c.settle_tau_s) if dt > 0 else 0.0
             self._filtered += (self._true() - self._filtered) * k
-            shown = self._filtered - self._zero + c.noise_g * float(self.rng.standard_normal())
+            shown = self._filtered - self._zero + c.noise_g * self.rng.normal()
             shown = round(shown / c.quantum_g) * c.quantum_g
             rate = abs(shown - self._last_shown) / dt if dt > 0 else 0.0
             self._last_shown = shown
@@ -302,7 +302,7 @@ class SimGripper(Gripper):
         super().__init__(clock, cfg.rig.gripper.stale_after_s)
         self.c = cfg.sim.devices.gripper
         self.engine = engine
-        self.rng = engine.rng("gripper")
+        self.rng = engine.randoms("gripper")
         self.min_width = self.c.min_width_mm
         self.max_width = self.c.max_width_mm
         self._next = math.inf
@@ -354,7 +354,7 @@ class SimArm(Arm):
         super().__init__(clock)
         self.c = cfg.sim.devices.arm
         self.engine = engine
-        self.rng = engine.rng("arm")
+        self.rng = engine.randoms("arm")
         self.pose = "holder"
         self._tcp = [0.3, -0.2, 0.25, 0.0, math.pi, 0.0]
 
@@ -370,7 +370,7 @@ class SimArm(Arm):
             base = c.place_s if dst == "holder" else (c.grasp_s if dst == "grasp" else c.lift_s)
         else:
             base = c.lift_s
-        return base * (1.0 + c.jitter * float(self.rng.uniform(-1, 1)))
+        return base * (1.0 + c.jitter * self.rng.uniform(-1, 1))
 
     async def move(self, pose: str, progress: Callable[[float], None] | None = None) -> None:
         if pose not in self.KNOWN:

@@ -33,6 +33,34 @@ from squeezelab.config import Config
 from squeezelab.sim.physics import BottleWorld
 
 
+class Randoms:
+    """Scalar random numbers drawn in blocks from one numpy Generator.
+
+    A single draw from numpy costs about a microsecond of call overhead; the
+    simulator draws hundreds of thousands per trial, so it takes them from
+    pre-drawn blocks.  ``gen`` is the Generator itself, for array draws.
+    """
+
+    def __init__(self, gen: np.random.Generator, block: int = 2048) -> None:
+        self.gen = gen
+        self.block = block
+        self._normals: list[float] = []
+        self._uniforms: list[float] = []
+
+    def normal(self) -> float:
+        if not self._normals:
+            self._normals = self.gen.standard_normal(self.block).tolist()
+        return self._normals.pop()
+
+    def random(self) -> float:
+        if not self._uniforms:
+            self._uniforms = self.gen.random(self.block).tolist()
+        return self._uniforms.pop()
+
+    def uniform(self, lo: float = 0.0, hi: float = 1.0) -> float:
+        return lo + (hi - lo) * self.random()
+
+
 class EventSource(Protocol):
     def first_event(self, t: float) -> float | None: ...
 
@@ -47,7 +75,7 @@ class SimEngine:
         self.seed = seed
         # Independent, reproducible random streams: one for the world, one per device.
         self._seeds = np.random.SeedSequence(seed)
-        self.world = BottleWorld(cfg.sim, self.rng("world"), t0=clock.now())
+        self.world = BottleWorld(cfg.sim, Randoms(self.rng("world")), t0=clock.now())
         self._heap: list[tuple[float, int, EventSource]] = []
         self._seq = itertools.count()
         self._sources: list[EventSource] = []
@@ -60,6 +88,9 @@ class SimEngine:
         """A random generator for ``name``, independent of the others and fixed by the seed."""
         key = sum(ord(c) * 131**i for i, c in enumerate(name)) % (2**32)
         return np.random.default_rng(np.random.SeedSequence([self.seed, key]))
+
+    def randoms(self, name: str) -> Randoms:
+        return Randoms(self.rng(name))
 
     def add(self, source: EventSource) -> None:
         self._sources.append(source)

@@ -60,10 +60,14 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from squeezelab.config import BottleCfg, SimConfig
+
+if TYPE_CHECKING:
+    from squeezelab.sim.engine import Randoms
 
 G = 9.81
 
@@ -160,7 +164,7 @@ class GripperMotion:
 class BottleWorld:
     """State and time integration of the bottle, its liquid, the gripper and the scale pan."""
 
-    def __init__(self, cfg: SimConfig, rng: np.random.Generator, t0: float = 0.0) -> None:
+    def __init__(self, cfg: SimConfig, rng: "Randoms", t0: float = 0.0) -> None:
         self.cfg = cfg
         b = cfg.bottle
         self.b = b
@@ -191,13 +195,12 @@ class BottleWorld:
         self.orient = 0.0                # 0 upright .. 1 inverted
         self._turn: tuple[float, float, float, float] | None = None   # t0, t1, s0, s1
 
-        # Random streams (drawn in blocks: cheap and deterministic)
-        self._normals: list[float] = []
-        self._uniforms: list[float] = []
 
         self.p_atm0 = cfg.atmosphere_pa
         self.p_atm = cfg.atmosphere_pa
         self._atm_x = 0.0
+        self._atm_t = t0
+        self._atm_next = t0
         self._log_g = 0.0
         self.bubble_until = -1.0
         self.bubbles = 0
@@ -227,22 +230,11 @@ class BottleWorld:
         self.bottle_index = 0
         self.fill(new_bottle=True)
 
-    # ------------------------------------------------------------------ random
-    def _normal(self) -> float:
-        if not self._normals:
-            self._normals = self.rng.standard_normal(4096).tolist()
-        return self._normals.pop()
-
-    def _uniform(self) -> float:
-        if not self._uniforms:
-            self._uniforms = self.rng.random(4096).tolist()
-        return self._uniforms.pop()
-
     # ------------------------------------------------------------------ bottle life
     def fill(self, new_bottle: bool = False) -> None:
         """(Re)fill the bottle, upright, at atmospheric pressure."""
         b = self.b
-        jitter = b.fill_jitter_g * (2 * self._uniform() - 1)
+        jitter = b.fill_jitter_g * (2 * self.rng.random() - 1)
         self.liquid_ml = (b.fill_g + jitter) / self.rho
         self.settle = 0.0
         v_air = self._free_volume(0.0) - 0.0
@@ -389,10 +381,12 @@ class BottleWorld:
         # Disturbances: flow resistance (OU on the log-conductance), weather.
         if self._res_sigma > 0.0:
             th = dt * self._res_inv_tau
-            self._log_g += -self._log_g * th + self._res_sigma * math.sqrt(2.0 * th) * self._normal()
-        if self._atm_drift > 0.0:
-            th = dt / 600.0
-            self._atm_x += -self._atm_x * th + math.sqrt(2.0 * th) * self._normal()
+            self._log_g += -self._log_g * th + self._res_sigma * math.sqrt(2.0 * th) * self.rng.normal()
+        if self._atm_drift > 0.0 and t >= self._atm_next:
+            # Weather: an OU process with a 10 min time constant, updated every second.
+            th = (t - self._atm_t) / 600.0
+            self._atm_t, self._atm_next = t, t + 1.0
+            self._atm_x += -self._atm_x * th + math.sqrt(2.0 * th) * self.rng.normal()
             self.p_atm = self.p_atm0 + self._atm_drift * self._atm_x
 
         # Pressure from the state: squeeze -> free volume -> gas law with compliant walls.
@@ -405,8 +399,8 @@ class BottleWorld:
         if self.sealed:
             if q > 0.0:
                 moving = True
-                if self._bubble_rate > 0.0 and self._uniform() < self._bubble_rate * dt:
-                    self.bubble_until = self.t + dist.bubble_duration_s * (0.5 + self._uniform())
+                if self._bubble_rate > 0.0 and self.rng.random() < self._bubble_rate * dt:
+                    self.bubble_until = self.t + dist.bubble_duration_s * (0.5 + self.rng.random())
                     self.bubbles += 1
                 if self.t < self.bubble_until:
                     # An air pocket at the opening: air leaves instead of liquid for a moment.
@@ -431,8 +425,10 @@ class BottleWorld:
                 moving = True
         else:
             # Open to the air: the headspace equalises with the atmosphere.
+            # (The amount that puts the pressure exactly at the atmosphere is p_atm times
+            # the free volume at zero gauge pressure.)
             k = dt / self._eq_tau
-            self.air += (self.p_atm * self.v_air - self.air) * (k if k < 1.0 else 1.0)
+            self.air += (self.p_atm * self.v_free - self.air) * (k if k < 1.0 else 1.0)
             if abs(self.p_air - self.p_atm) > 0.5:
                 moving = True
 
@@ -453,6 +449,7 @@ class BottleWorld:
         v_sq = self.squeeze_volume(d) if d > 0.0 else 0.0
         v_free = self.b.volume_ml - v_sq - self.hand_ml - self.liquid_ml
         p = self._solve_pressure(v_free)
+        self.v_free = v_free
         self.p_air = p
         self.v_air = v_free + self._a * (p - self.p_atm)
         inverted = self.orient > 0.5

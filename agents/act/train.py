@@ -1,0 +1,460 @@
+"""Training ACT on squeezelab trials: one process, or several under ``torchrun`` (DDP).
+
+What one run does:
+
+1. reads the complete trials of the dataset folders (:mod:`.data`), splits
+   them by trial into training and validation (from the seed), computes the
+   normalisation statistics on the training trials;
+2. builds the model; loads a torchvision ResNet18 file into the backbone if
+   one is given, else sets its frozen batch norms from training images;
+3. trains with AdamW (transformer at ``lr``, backbone at ``lr_backbone``),
+   bf16 autocast where the hardware has native bf16, channels-last images;
+4. validates every ``val_every`` steps on a fixed sample of validation
+   chunks and keeps ``best.pt`` (lowest validation L1 of the action the agent
+   actually executes: zero latent), and ``last.pt`` every ``save_every`` steps
+   and at the end (with the optimiser state, step, sampler and RNG state for
+   ``--resume``);
+5. Ctrl-C (SIGINT) or SIGTERM stops at the end of the step in progress,
+   saves ``last.pt`` and returns normally; a second Ctrl-C aborts at once
+   (the files on disk stay whole: every write is atomic).
+
+Under ``torchrun`` (``WORLD_SIZE`` > 1) the process group is initialised
+from the environment (gloo on CPU, NCCL on GPUs), the model is wrapped in
+``DistributedDataParallel``, each rank draws its own shard of every epoch
+(:class:`.data.ShardedSampler`), and only rank 0 validates and writes files.
+The ranks agree every step on whether to stop, so a signal stops all of them
+at the same step.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from squeezelab import __version__
+from squeezelab.agents.act._torch import nn, torch
+from squeezelab.agents.act.checkpoint import LAST, BEST, CheckpointError, load_checkpoint, save_checkpoint
+from squeezelab.agents.act.data import (
+    ChunkDataset, DatasetError, ShardedSampler, compute_stats, scan, split, trained_on, validation_indices,
+)
+from squeezelab.agents.act.model import ACT, ModelSpec, act_loss, count_parameters
+from squeezelab.agents.act.resnet import load_pretrained_file
+from squeezelab.agents.act.runtime import autocast, resolve_device, resolve_precision
+from squeezelab.config import ACTConfig
+from squeezelab.episodes import IMAGE_CAM, QPOS_NAMES
+
+
+class TrainError(ValueError):
+    """A training run that cannot start (bad resume, bad backbone file); one line."""
+
+
+@dataclass
+class TrainOptions:
+    datasets: list[Path]
+    out: Path
+    cfg: ACTConfig
+    device: str = "cpu"
+    resume: bool = False
+    steps: int | None = None                 # with resume: a new total; else cfg.steps
+    pretrained_backbone: Path | None = None
+    quiet: bool = False
+    console: Console | None = None
+
+
+@dataclass
+class TrainResult:
+    step: int
+    interrupted: bool
+    best_val_l1: float
+    best_step: int
+    last_loss: float
+    samples_per_s: float
+    seconds: float
+    out: Path
+    history: list[dict[str, float]] = field(default_factory=list)
+    model: Any = None              # the trained ACT module (unwrapped), on its device
+
+
+# ---------------------------------------------------------------------------
+# Distributed context
+# ---------------------------------------------------------------------------
+
+
+@dataclass
+class Dist:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+    initialised: bool = False
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    @classmethod
+    def from_env(cls, device_kind: str) -> "Dist":
+        """Join the process group that ``torchrun`` describes in the environment (if any)."""
+        world = int(os.environ.get("WORLD_SIZE", "1"))
+        if world <= 1:
+            return cls()
+        import torch.distributed as dist
+
+        rank = int(os.environ["RANK"])
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        if not dist.is_initialized():
+            backend = "nccl" if device_kind == "cuda" else "gloo"
+            if device_kind == "cuda":
+                torch.cuda.set_device(local)
+            dist.init_process_group(backend=backend)
+        return cls(rank=rank, world=world, local_rank=local, initialised=True)
+
+    def any_true(self, flag: bool) -> bool:
+        """True on every rank if ``flag`` is true on any (one tiny all-reduce)."""
+        if not self.initialised:
+            return flag
+        import torch.distributed as dist
+
+        t = torch.tensor([1 if flag else 0], dtype=torch.int32)
+        if dist.get_backend() == "nccl":
+            t = t.cuda()
+        dist.all_reduce(t, op=dist.ReduceOp.MAX)
+        return bool(t.item())
+
+    def barrier(self) -> None:
+        if self.initialised:
+            import torch.distributed as dist
+
+            dist.barrier()
+
+    def close(self) -> None:
+        if self.initialised:
+            import torch.distributed as dist
+
+            if dist.is_initialized():
+                dist.destroy_process_group()
+
+
+# ---------------------------------------------------------------------------
+# Stop on Ctrl-C / SIGTERM at a step boundary
+# ---------------------------------------------------------------------------
+
+
+class StopFlag:
+    """First SIGINT/SIGTERM sets the flag; a second SIGINT raises KeyboardInterrupt."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self.signal_name = ""
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        if self.requested and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.requested = True
+        self.signal_name = signal.Signals(signum).name
+
+    @contextmanager
+    def installed(self) -> Iterator["StopFlag"]:
+        import threading
+
+        if threading.current_thread() is not threading.main_thread():
+            yield self
+            return
+        old = {s: signal.signal(s, self._handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield self
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+
+
+# ---------------------------------------------------------------------------
+# The run
+# ---------------------------------------------------------------------------
+
+
+def _to(batch: dict[str, np.ndarray], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(v).to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def make_optimizer(model: ACT, cfg: ACTConfig) -> torch.optim.Optimizer:
+    """AdamW with two groups: transformer/heads at ``lr``, backbone at ``lr_backbone`` (0 freezes it)."""
+    if cfg.lr_backbone <= 0:
+        for p in model.backbone.parameters():
+            p.requires_grad_(False)
+    groups = [{"params": list(model.head_parameters()), "lr": cfg.lr}]
+    backbone = list(model.backbone_parameters())
+    if backbone:
+        groups.append({"params": backbone, "lr": cfg.lr_backbone})
+    try:    # the fused kernel is 2-4x faster on CPU than the per-tensor loop
+        return torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+
+@torch.no_grad()
+def validate(model: ACT, ds: ChunkDataset, indices: np.ndarray, batch_size: int, device: torch.device,
+             precision: str, kl_weight: float) -> dict[str, float]:
+    """Mean validation losses: with the CVAE's posterior mean (l1, kl, loss) and with the
+    zero latent the agent uses (``l1_zero``, the number best.pt is chosen on)."""
+    was_training = model.training
+    model.eval()
+    sums = {"loss": 0.0, "l1": 0.0, "kl": 0.0, "l1_zero": 0.0}
+    n = 0
+    try:
+        for i in range(0, len(indices), batch_size):
+            b = _to(ds.batch(indices[i:i + batch_size]), device)
+            target = model.normalise_actions(b["actions"])
+            with autocast(device, precision):
+                post = model(b["images"], b["state"], b["actions"], b["is_pad"], sample_latent=False)
+                zero = model(b["images"], b["state"])
+            lp = act_loss(post, target, b["is_pad"], kl_weight)
+            lz = act_loss(zero, target, b["is_pad"], 0.0)
+            k = len(b["state"])
+            for key in ("loss", "l1", "kl"):
+                sums[key] += float(lp[key]) * k
+            sums["l1_zero"] += float(lz["l1"]) * k
+            n += k
+    finally:
+        model.train(was_training)
+    return {k: v / max(n, 1) for k, v in sums.items()}
+
+
+def _progress(console: Console, quiet: bool) -> Progress:
+    return Progress(
+        TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
+        TextColumn("loss {task.fields[loss]:.4f}"), TextColumn("val {task.fields[val]}"),
+        TextColumn("{task.fields[sps]:.2f} steps/s"), TimeElapsedColumn(), TextColumn("eta"),
+        TimeRemainingColumn(), console=console, disable=quiet, transient=False,
+    )
+
+
+def train(opts: TrainOptions) -> TrainResult:
+    """Run (or resume) one training; see the module docstring."""
+    console = opts.console or Console(stderr=True)
+    device = resolve_device(opts.device)
+    dist = Dist.from_env(device.type)
+    try:
+        return _train(opts, console, device, dist)
+    finally:
+        dist.close()
+
+
+def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dist) -> TrainResult:
+    if device.type == "cuda" and dist.initialised:
+        device = torch.device("cuda", dist.local_rank)
+    out = Path(opts.out)
+    say = console.print if dist.main else (lambda *a, **k: None)
+
+    # -- resume: the run's config and state come from last.pt ----------------------------
+    ckpt = None
+    cfg = opts.cfg
+    if opts.resume:
+        last = out / LAST
+        if not last.is_file():
+            raise TrainError(f"--resume: no {LAST} in {out}")
+        try:
+            ckpt = load_checkpoint(last)
+        except CheckpointError as e:
+            raise TrainError(f"--resume: {e}") from None
+        if ckpt.optimizer is None:
+            raise TrainError(f"--resume: {last} holds no optimiser state")
+        cfg = ACTConfig.model_validate(ckpt.meta["config"])
+    total_steps = opts.steps if opts.steps is not None else cfg.steps
+    precision = resolve_precision(cfg.precision, device)
+
+    # -- data --------------------------------------------------------------------------
+    trials, infos = scan(opts.datasets)
+    ids = [i.dataset_id for i in infos]
+    if ckpt is not None and ckpt.meta.get("dataset_ids") != ids:
+        raise TrainError(f"--resume: {out / LAST} was trained on datasets {ckpt.meta.get('dataset_ids')}, "
+                         f"these are {ids}")
+    rates = {t.rate_hz for t in trials}
+    if len(rates) > 1:
+        raise DatasetError(f"trials were recorded at different control rates: {sorted(rates)} Hz")
+    train_trials, val_trials = split(trials, cfg.val_fraction, cfg.seed)
+    camera_hw = trials[0].image_hw
+    image_size = tuple(cfg.image_size) if cfg.image_size is not None else camera_hw
+    stats = compute_stats(train_trials, cfg.std_floor)
+    budget = cfg.cache_images_mb
+    train_ds = ChunkDataset(train_trials, cfg.chunk_size, image_size, cache_mb=budget)
+    val_ds = ChunkDataset(val_trials, cfg.chunk_size, image_size, cache_mb=budget) if val_trials else None
+    val_idx = validation_indices(len(val_ds), cfg.val_batches * cfg.batch_size, cfg.seed) if val_ds else None
+
+    # -- model -------------------------------------------------------------------------
+    torch.manual_seed(cfg.seed)
+    spec = ModelSpec.from_config(cfg, state_dim=len(QPOS_NAMES), action_dim=train_trials[0].actions.shape[1],
+                                 image_size=image_size)  # type: ignore[arg-type]
+    model = ACT(spec)
+    calibrated = False
+    pretrained = None
+    if ckpt is not None:
+        model.load_state_dict(ckpt.weights, strict=True)
+        calibrated = bool(ckpt.meta.get("backbone_calibrated"))
+        pretrained = ckpt.meta.get("pretrained_backbone")
+    else:
+        if opts.pretrained_backbone is not None:
+            try:
+                load_pretrained_file(model.backbone, opts.pretrained_backbone)
+            except ValueError as e:
+                raise TrainError(f"--pretrained-backbone: {e}") from None
+            pretrained = str(Path(opts.pretrained_backbone).resolve())
+        elif cfg.calibrate_backbone:
+            rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 0xB9]))
+            pick = rng.choice(len(train_ds), size=min(64, len(train_ds)), replace=False)
+            model.calibrate_backbone(torch.from_numpy(train_ds.batch(pick)["images"]))
+            calibrated = True
+        model.set_stats(stats)
+    model.to(device)
+    model.backbone.to(memory_format=torch.channels_last)
+    optimizer = make_optimizer(model, cfg)
+    step = 0
+    best_l1 = math.inf
+    best_step = -1
+    history: list[dict[str, float]] = []
+    sampler = ShardedSampler(len(train_ds), cfg.batch_size, cfg.seed, dist.rank, dist.world)
+    if ckpt is not None:
+        optimizer.load_state_dict(ckpt.optimizer)
+        step = int(ckpt.meta["step"])
+        best_l1 = float(ckpt.meta.get("best_val_l1") if ckpt.meta.get("best_val_l1") is not None else math.inf)
+        best_step = int(ckpt.meta.get("best_step", -1))
+        history = list(ckpt.meta.get("history", []))
+        sampler.load_state(ckpt.meta["sampler"])
+        if dist.rank == 0 and isinstance(ckpt.rng.get("torch"), torch.Tensor):
+            torch.set_rng_state(ckpt.rng["torch"])
+        else:
+            torch.manual_seed(hash((cfg.seed, step, dist.rank)) % 2**62)
+    else:
+        torch.manual_seed(cfg.seed * 1009 + dist.rank)    # dropout / latent noise differ per rank
+    net: nn.Module = model
+    if dist.initialised:
+        from torch.nn.parallel import DistributedDataParallel
+
+        net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+
+    base_meta: dict[str, Any] = {
+        "software_version": __version__, "torch_version": torch.__version__,
+        "config": cfg.model_dump(mode="json"), "model_spec": spec.to_dict(), "stats": stats,
+        "observation": {"camera": IMAGE_CAM, "image_height": camera_hw[0], "image_width": camera_hw[1],
+                        "model_image_size": list(image_size), "state_names": list(QPOS_NAMES),
+                        "action": "relative gripper move (mm)", "rate_hz": rates.pop()},
+        "datasets": [{"path": str(i.folder.resolve()), "dataset_id": i.dataset_id, "files": i.files,
+                      "used": i.used, "skipped": i.skipped} for i in infos],
+        "dataset_ids": ids, "trained_on": trained_on(trials),
+        "train_trials": [str(t.path) for t in train_trials], "val_trials": [str(t.path) for t in val_trials],
+        "precision": precision, "device": device.type, "world_size": dist.world,
+        "pretrained_backbone": pretrained, "backbone_calibrated": calibrated,
+        "parameters": count_parameters(model),
+    }
+
+    def meta_now(kind: str, loss: float) -> dict[str, Any]:
+        return {**base_meta, "kind": kind, "step": step, "steps": total_steps, "train_loss": loss,
+                "best_val_l1": None if not math.isfinite(best_l1) else best_l1, "best_step": best_step,
+                "history": history[-200:], "sampler": sampler.state(),
+                "created": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+
+    saved_at = -1
+
+    def save_last(loss: float) -> None:
+        nonlocal saved_at
+        saved_at = step
+        if dist.main:
+            rng = {"torch": torch.get_rng_state()}
+            save_checkpoint(out / LAST, model.state_dict(), meta_now("last", loss),
+                            optimizer=optimizer.state_dict(), rng=rng)
+
+    def save_best(loss: float) -> None:
+        if dist.main:
+            save_checkpoint(out / BEST, model.state_dict(), meta_now("best", loss))
+
+    if dist.main:
+        out.mkdir(parents=True, exist_ok=True)
+        n_reg = sum(t.steps for t in trials)
+        skipped = sum(sum(i.skipped.values()) for i in infos)
+        say(f"ACT: {len(train_trials)} training / {len(val_trials)} validation trials "
+            f"({n_reg} regulation steps; {skipped} trial(s) skipped), trained on {base_meta['trained_on']!r}; "
+            f"images {camera_hw[0]}x{camera_hw[1]} -> {image_size[0]}x{image_size[1]}; "
+            f"{count_parameters(model) / 1e6:.1f} M parameters; {device.type} {precision}"
+            + (f" x{dist.world} ranks" if dist.world > 1 else "")
+            + ("; backbone " + ("ImageNet weights" if pretrained else "from scratch (frozen BN calibrated)"
+                                if calibrated else "from scratch")), highlight=False)
+        if not val_trials:
+            say("[yellow]only one trial: no validation; best.pt is the last step's weights[/]")
+        if step >= total_steps:
+            say(f"already at step {step} of {total_steps}: nothing to train (give a larger --steps)")
+
+    stop = StopFlag()
+    loss_value = float("nan")
+    interrupted = False
+    t_start = time.perf_counter()
+    start_step = step
+    model.train()
+    progress = _progress(console, opts.quiet or not dist.main)
+    with stop.installed(), progress:
+        task = progress.add_task("train", total=total_steps, completed=step, loss=float("nan"), val="-", sps=0.0)
+        while step < total_steps:
+            if dist.any_true(stop.requested):
+                interrupted = True
+                break
+            b = _to(train_ds.batch(sampler.next_batch()), device)
+            with autocast(device, precision):
+                out_ = net(b["images"], b["state"], b["actions"], b["is_pad"])
+            losses = act_loss(out_, model.normalise_actions(b["actions"]), b["is_pad"], cfg.kl_weight)
+            optimizer.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            if cfg.grad_clip_norm > 0:
+                nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
+            optimizer.step()
+            step += 1
+            loss_value = float(losses["loss"].detach())
+            if not math.isfinite(loss_value):
+                save_last(loss_value)
+                raise TrainError(f"loss is {loss_value} at step {step} (last.pt saved); lower lr or check the data")
+            sps = (step - start_step) / max(time.perf_counter() - t_start, 1e-9)
+            progress.update(task, completed=step, loss=loss_value, sps=sps)
+            last_step = step == total_steps
+            if dist.main and (step % cfg.val_every == 0 or last_step):
+                entry = {"step": float(step), "loss": loss_value, "l1": float(losses["l1"].detach()),
+                         "kl": float(losses["kl"].detach())}
+                if val_ds is not None:
+                    v = validate(model, val_ds, val_idx, cfg.batch_size, device, precision, cfg.kl_weight)
+                    entry.update({f"val_{k}": x for k, x in v.items()})
+                    improved = v["l1_zero"] < best_l1
+                    if improved:
+                        best_l1, best_step = v["l1_zero"], step
+                    history.append(entry)
+                    progress.update(task, val=f"{v['l1_zero']:.4f}" + (" *" if improved else ""))
+                    msg = (f"step {step}/{total_steps}  loss {loss_value:.4f}  val l1 {v['l1_zero']:.4f}"
+                           f"{' (best)' if improved else ''}  {sps:.2f} steps/s")
+                    if opts.quiet:
+                        say(msg, highlight=False)
+                    if improved:
+                        save_best(loss_value)
+                else:
+                    history.append(entry)
+            if dist.main and (step % cfg.save_every == 0 or last_step):
+                save_last(loss_value)
+        seconds = time.perf_counter() - t_start
+    if dist.main:
+        if saved_at != step:
+            save_last(loss_value)
+        if val_ds is None or not (out / BEST).is_file():
+            save_best(loss_value)
+        if interrupted:
+            say(f"[yellow]{stop.signal_name or 'stop'}: stopped at step {step}; saved {out / LAST} "
+                f"(continue with --resume)[/]", highlight=False)
+    dist.barrier()
+    sps = (step - start_step) / max(seconds, 1e-9)
+    return TrainResult(step=step, interrupted=interrupted, best_val_l1=best_l1, best_step=best_step,
+                       last_loss=loss_value, samples_per_s=sps * cfg.batch_size * dist.world, seconds=seconds,
+                       out=out, history=history, model=model)

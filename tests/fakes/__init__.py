@@ -1,0 +1,18 @@
+"""Wire-level fakes of the rig's devices, for the drivers' tests (and anyone else's).
+
+Each fake speaks its device's real protocol on a real transport -- a
+pseudo-terminal pair for serial devices, a socket, or a bleak backend for BLE
+-- so the driver under test runs unchanged.  Import them as ``fakes.<module>``
+(pytest puts ``tests/`` on the path).  Among them:
+
+* :mod:`fakes.pty` -- a pseudo-terminal pair: the driver opens the slave's path
+  as if it were /dev/ttyUSB0, the fake reads and writes the master;
+* :mod:`fakes.fake_kern` -- a Kern PCB scale speaking its RS-232 line protocol;
+* :mod:`fakes.fake_magtouch` -- the MagTouch fingertip's Arduino streaming 0xAA frames;
+* :mod:`fakes.fake_ble` -- the instrumented bottle as a BLE peripheral, with
+  bleak client and scanner backends that reach it.
+
+The fakes take their values from callbacks, so a test can feed them the
+simulated world's state and run the whole protocol against a real driver
+(tests/test_mixed_rig.py).
+"""

@@ -1,0 +1,167 @@
+"""``squeezelab devices``: every device probed in parallel, quickly, with hints; the probe contract."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import subprocess
+import sys
+import time
+import types
+from pathlib import Path
+
+import pytest
+
+from fakes.fake_kern import FakeKernScale
+from squeezelab.cli import main
+from squeezelab.cli.devices import hint_for, probe_real
+from squeezelab.clock import RealtimeClock
+from squeezelab.config import load_config
+from squeezelab.devices import DeviceError, DeviceStatus, MissingExtra
+from squeezelab import rig as rig_module
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "data" / "rigs" / "paper.toml"
+KINDS = ["pressure", "scale", "tactile", "camera", "gripper", "arm", "trigger"]
+
+
+def run_cli(*args: str, timeout: float = 60.0) -> tuple[subprocess.CompletedProcess, float]:
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "squeezelab", "devices", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+    return proc, time.perf_counter() - t0
+
+
+def test_paper_rig_with_nothing_plugged_in(tmp_path: Path) -> None:
+    # The paper rig's placeholders, with the serial ports pointed where nothing can be.
+    proc, elapsed = run_cli("--config", str(PAPER), "--json", "--timeout", "2",
+                            "--set", f"rig.scale.port={tmp_path}/ttyUSB1",
+                            "--set", f"rig.tactile.port={tmp_path}/ttyACM0")
+    assert proc.returncode == 1, proc.stderr             # 1: some device is missing
+    assert elapsed < 15.0                                # probed in parallel, each bounded (2 s + 1 s grace)
+    rows = json.loads(proc.stdout)
+    assert [r["kind"] for r in rows] == KINDS
+    assert not any(r["connected"] or r["ok"] for r in rows)
+    assert all(r["hint"] for r in rows)                  # every missing device says what to do
+    by = {r["kind"]: r for r in rows}
+    assert "no such port" in by["scale"]["hint"] and "no such port" in by["tactile"]["hint"]
+    assert by["pressure"]["driver"] == "ble" and by["pressure"]["where"] == "EB:9D:08:1A:E8:FD"
+
+
+def test_paper_rig_table_as_shipped() -> None:
+    proc, elapsed = run_cli("--config", str(PAPER))
+    assert proc.returncode == 1
+    assert elapsed < 15.0
+    out = proc.stdout
+    assert "/7 ready" in out
+    for kind in KINDS:
+        assert f"{kind}:" in out                        # one hint line per device that is not ready
+
+
+def test_simulated_rig_is_all_ready() -> None:
+    proc, elapsed = run_cli("--json")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    rows = {r["kind"]: r for r in json.loads(proc.stdout)}
+    assert list(rows) == KINDS
+    assert all(r["state"] == "simulated" and r["connected"] for r in rows.values())
+    cfg = load_config(None)
+    assert rows["pressure"]["rate_hz"] == pytest.approx(cfg.sim.devices.pressure.rate_hz, rel=0.2)
+    assert rows["tactile"]["rate_hz"] == pytest.approx(cfg.sim.devices.tactile.rate_hz, rel=0.2)
+    assert rows["gripper"]["rate_hz"] == pytest.approx(cfg.sim.devices.gripper.rate_hz, rel=0.2)
+    assert cfg.sim.devices.scale.rate_min_hz * 0.7 <= rows["scale"]["rate_hz"] <= cfg.sim.devices.scale.rate_max_hz * 1.3
+    assert elapsed < 15.0
+
+
+def test_a_real_scale_among_simulated_devices(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    with FakeKernScale(rate_hz=10.0, weight=lambda: 12.5) as fake:
+        toml = tmp_path / "rig.toml"
+        toml.write_text(f'[rig.scale]\ndriver = "kern"\nport = "{fake.port}"\n[rig.camera]\ndriver = "none"\n')
+        code = main(["devices", "--config", str(toml), "--json", "--timeout", "2"])
+    rows = {r["kind"]: r for r in json.loads(capsys.readouterr().out)}
+    assert code == 0
+    assert rows["scale"]["state"] == "connected" and rows["scale"]["rate_hz"] > 3
+    assert rows["camera"]["state"] == "not used"
+    assert rows["pressure"]["state"] == "simulated"
+
+
+def test_bad_config_exits_2(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[rig.scale]\ndriver = "kern"\nbaud = 1234\n')
+    assert main(["devices", "--config", str(bad)]) == 2
+
+
+# ---------------------------------------------------------------------------
+# The probe contract, with stand-in driver modules
+# ---------------------------------------------------------------------------
+
+
+def install(monkeypatch: pytest.MonkeyPatch, name: str, **attrs) -> str:
+    mod = types.ModuleType(name)
+    for k, v in attrs.items():
+        setattr(mod, k, v)
+    monkeypatch.setitem(sys.modules, name, mod)
+    return name
+
+
+async def test_probe_contract_edge_cases(monkeypatch: pytest.MonkeyPatch) -> None:
+    cfg = load_config(PAPER)
+    clock = RealtimeClock()
+
+    async def hangs(cfg, clock, timeout):
+        await asyncio.sleep(3600)
+
+    async def raises(cfg, clock, timeout):
+        raise DeviceError("the gripper said no", hint="do the thing")
+
+    async def crashes(cfg, clock, timeout):
+        raise PermissionError(13, "Permission denied")
+
+    async def wrong_type(cfg, clock, timeout):
+        return {"connected": True}
+
+    async def fine(cfg, clock, timeout):
+        return DeviceStatus(kind="?", driver="?", connected=True, rate_hz=20.0)
+
+    cases = {
+        "tests_fake_noprobe": ({}, "no probe"),
+        "tests_fake_hangs": ({"probe": hangs}, "no answer"),
+        "tests_fake_raises": ({"probe": raises}, "absent"),
+        "tests_fake_crashes": ({"probe": crashes}, "error"),
+        "tests_fake_wrong": ({"probe": wrong_type}, "error"),
+        "tests_fake_fine": ({"probe": fine}, "connected"),
+    }
+    for name, (attrs, state) in cases.items():
+        install(monkeypatch, name, **attrs)
+        monkeypatch.setitem(rig_module.DRIVERS, ("gripper", "schunk"), (f"{name}:make", "gripper"))
+        t0 = time.perf_counter()
+        row = await probe_real("gripper", cfg, clock, timeout=0.3)
+        assert row.state == state, (name, row)
+        assert time.perf_counter() - t0 < 3.0
+        assert row.status.kind == "gripper" and row.status.driver == "schunk"
+        assert row.ok == (state == "connected")
+        if not row.ok:
+            assert row.status.hint
+
+    # A module that does not exist yet, and one whose SDK is missing.
+    monkeypatch.setitem(rig_module.DRIVERS, ("arm", "ur3"), ("squeezelab.drivers.not_written_yet:make", "ur"))
+    row = await probe_real("arm", cfg, clock, timeout=0.3)
+    assert row.state == "not implemented" and row.status.where == "192.168.1.10"
+
+    class Finder:
+        def find_spec(self, fullname, path=None, target=None):
+            if fullname == "tests_fake_sdk_user":
+                raise ModuleNotFoundError("No module named 'rtde_control'", name="rtde_control")
+            return None
+
+    monkeypatch.setattr(sys, "meta_path", [Finder(), *sys.meta_path])
+    monkeypatch.setitem(rig_module.DRIVERS, ("arm", "ur3"), ("tests_fake_sdk_user:make", "ur"))
+    row = await probe_real("arm", cfg, clock, timeout=0.3)
+    assert row.state == "absent" and row.status.hint == "pip install 'squeezelab[ur]'"
+
+
+def test_hints_for_raw_errors() -> None:
+    assert "dialout" in hint_for(PermissionError(13, "Permission denied"))
+    assert "libusb" in hint_for(OSError("libusb-1.0.so.0: cannot open shared object file"))
+    assert "unreachable" in hint_for(OSError(113, "No route to host"))
+    assert "refuses" in hint_for(ConnectionRefusedError(111, "refused"))
+    assert hint_for(MissingExtra("ur3", "rtde_control", "ur")) == "pip install 'squeezelab[ur]'"
