@@ -276,6 +276,7 @@ class CollectProtocol:
             image_shape=(cam.height, cam.width) if cam is not None else None,
             compression=self.cfg.episodes.image_compression, flush_every=self.cfg.episodes.flush_every,
             with_trigger=self.rig.trigger is not None,
+            frames_per_write=1 if self.clock.realtime else None,
         )
         self.recorder = Recorder(self.rig, self.writer)
         self.gripper.sync_target()

@@ -505,8 +505,10 @@ class HandModelCfg(Strict):
 
     rate_hz: PositiveFloat = Field(100.0, description="how often the hand is updated (Hz)")
     turn_s: PositiveFloat = Field(1.0, description="a person turns the bottle over in this long (s)")
+    skill_jitter: NonNegFloat = Field(0.05, description="random part of each person's skill (0 worst .. 1 best)")
     reaction_s: Span = Field((0.2, 0.5), description="from the start prompt to the first squeeze (s), best .. worst")
-    target_flow_g_s: Span = Field((2.0, 4.5), description="the flow a person aims for, uniform per person in [low, high] (g/s)")
+    target_flow_g_s: Span = Field((2.0, 4.5), description="the flow a person aims for (g/s), best .. worst (the skilled aim lower)")
+    target_person_sd: NonNegFloat = Field(0.15, description="log-sd of that aim from person to person")
     target_sd: NonNegFloat = Field(0.15, description="log-sd of a person's aim from trial to trial")
     delay_s: Span = Field((0.25, 0.45), description="perception delay (s), best .. worst")
     judge_sd: Span = Field((0.12, 0.3), description="log-sd of the noise on the judged flow, best .. worst")
@@ -518,7 +520,8 @@ class HandModelCfg(Strict):
     rate_gain: NonNegFloat = Field(0.4, description="change of the steady squeeze rate per g/s of error, per correction (mL/s)")
     rate_prior: Span = Field((0.8, 0.5), description="steady squeeze rate at the start, as a share of the aimed flow, best .. worst")
     hand_tau_s: Span = Field((0.12, 0.25), description="lag of the hand behind the intended squeeze (s), best .. worst")
-    max_speed_ml_s: Span = Field((25.0, 12.0), description="fastest squeeze or release (mL/s), best .. worst")
+    max_speed_ml_s: Span = Field((25.0, 12.0), description="fastest squeeze or correction (mL/s), best .. worst")
+    release_tau_s: PositiveFloat = Field(0.1, description="letting go: the hand opens (and the walls spring back) this fast (s)")
     tremor_ml: Span = Field((0.08, 0.35), description="amplitude of the tremor (mL), best .. worst")
     tremor_hz: PositiveFloat = Field(8.0, description="frequency of the tremor (Hz)")
     drift_ml: Span = Field((0.1, 0.5), description="sd of the slow wander of the grip (mL), best .. worst")
@@ -546,7 +549,7 @@ class HandModelCfg(Strict):
             w = getattr(self, name)
             if any(x < 0 for x in w) or sum(w) <= 0:
                 raise ValueError(f"{name} must be 4 chances >= 0 with a positive sum")
-        for name in ("interval_s", "target_flow_g_s", "pulse_hz", "pulse_ml", "ramp_error", "ramp_interval_s"):
+        for name in ("interval_s", "pulse_hz", "pulse_ml", "ramp_error", "ramp_interval_s"):
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi:
                 raise ValueError(f"{name} must be [low, high] with 0 < low <= high")

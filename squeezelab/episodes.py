@@ -238,7 +238,11 @@ class EpisodeWriter:
         flush_every: int = 150,
         with_gripper: bool = True,
         with_trigger: bool = False,
+        frames_per_write: int | None = None,
     ) -> None:
+        """``frames_per_write``: write images in pieces of this many frames.  h5py
+        holds the GIL while it writes (and compresses); on the real-time clock short
+        pieces keep each hold well under a control deadline's tolerance."""
         self.path = Path(path)
         self.tmp = self.path.with_name("." + self.path.name + ".partial")
         self.attrs = dict(attrs)
@@ -247,6 +251,7 @@ class EpisodeWriter:
         self.flush_every = max(1, int(flush_every))
         self.with_gripper = with_gripper
         self.with_trigger = with_trigger
+        self.frames_per_write = frames_per_write
         cols = dict(_COLUMNS)
         if with_gripper:
             cols.update(_GRIPPER_COLUMNS)
@@ -378,7 +383,10 @@ class EpisodeWriter:
             if c.images is not None:
                 ds = self._ds[IMAGES]
                 ds.resize((n1,) + c.images.shape[1:])
-                ds[n0:n1] = c.images[:n]
+                step = self.frames_per_write or n
+                for i in range(0, n, step):
+                    j = min(n, i + step)
+                    ds[n0 + i:n0 + j] = c.images[i:j]
             self.steps = n1
         self._append_rows((SCALE_TIME, SCALE_WEIGHT, SCALE_STABLE), c.scale)
         self._append_rows((BOTTLE_TIME, BOTTLE_PRESSURE), c.bottle)

@@ -150,6 +150,22 @@ async def test_stop_ends_a_move_short_of_its_pose(fake: FakeURController) -> Non
         await arm.disconnect()
 
 
+async def test_a_protective_stop_during_a_move_is_an_error(fake: FakeURController) -> None:
+    arm = UR3Arm(arm_cfg(fake.host, speed=0.02), clock())
+    await arm.connect()
+    try:
+        move = asyncio.create_task(arm.move("grasp"))
+        assert await until(lambda: fake.motion is not None)
+        with fake.lock:
+            fake.motion = None
+            fake.safety_bits |= 0b100                # safety_status_bits bit 2: protective stop
+        with pytest.raises(DeviceError, match="protective stop during the move to 'grasp'"):
+            await move
+        assert "PROTECTIVE STOP" in arm.status().detail
+    finally:
+        await arm.disconnect()
+
+
 async def test_a_hung_call_kills_and_restarts_the_arm_process(fake: FakeURController) -> None:
     arm = UR3Arm(arm_cfg(fake.host, command_timeout_s=2.0), clock())
     await arm.connect()

@@ -16,8 +16,10 @@ delay ago, judged with multiplicative noise.  Squeezing a bottle takes more
 force than a trigger, so compared with the teleoperator a hand corrects less
 often, more coarsely (a smallest correction; smaller wishes are skipped or
 rounded up), more slowly (lag and a speed limit), and shakes more.  People
-differ: each has a *skill* (0 worst .. 1 best, drawn from the seed) that sets
-every parameter between the config's ``(best, worst)`` pair, and tries a
+differ: each has a *skill* (0 worst .. 1 best) that sets every parameter
+between the config's ``(best, worst)`` pair -- the skills of successive people
+follow a golden-ratio sequence from a seeded start, with a little jitter, so
+any group of people spans the range as a real group would -- and tries a
 *strategy* per trial, more often a good one when skilled:
 
 ``steady``  squeeze until a stream shows, then intermittent corrections plus a
@@ -47,6 +49,7 @@ from squeezelab.assistant import SimAssistant
 from squeezelab.config import HandModelCfg
 
 STRATEGIES = ("steady", "pulse", "ramp", "over")
+GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 
 RELAXED = "relaxed"     # not squeezing (holding, turning, between trials)
 REACT = "react"         # told to start; the squeeze begins after a reaction time
@@ -118,8 +121,11 @@ class HandModel:
     def __init__(self, cfg: HandModelCfg, world: Any, rng: np.random.Generator) -> None:
         self.c = cfg
         self.world = world
-        # One integer from the named stream seeds every person's own generator.
+        # One integer from the named stream seeds every person's own generator; one number places
+        # the first person's skill, the next ones follow a golden-ratio sequence (well spread for
+        # any number of people, as a lab recruits people of every skill).
         self._base = int(rng.integers(0, 2**31 - 1))
+        self._skill0 = float(rng.random())
         self.person: Person | None = None
         self.rng = _Draws(np.random.default_rng(0))
         self.state = RELAXED
@@ -149,10 +155,12 @@ class HandModel:
         gen = np.random.default_rng(np.random.SeedSequence([self._base, index]))
         self.rng = _Draws(gen)
         u = self.rng.uniform
-        skill = u()
+        spread = (self._skill0 + index * GOLDEN) % 1.0
+        skill = min(1.0, max(0.0, spread + c.skill_jitter * u(-1.0, 1.0)))
         weights = tuple(_lerp((b, w), skill) for b, w in zip(c.strategy_best, c.strategy_worst))
+        target = _lerp(c.target_flow_g_s, skill) * math.exp(c.target_person_sd * self.rng.normal())
         self.person = Person(
-            index=index, skill=skill, target_g_s=u(*c.target_flow_g_s),
+            index=index, skill=skill, target_g_s=target,
             reaction_s=_lerp(c.reaction_s, skill), delay_s=_lerp(c.delay_s, skill),
             judge_sd=_lerp(c.judge_sd, skill), slowness=_lerp(c.slowness, skill),
             gain_ml=_lerp(c.gain_ml_per_g_s, skill), min_step_ml=_lerp(c.min_step_ml, skill),
@@ -251,11 +259,10 @@ class HandModel:
         if self.state == REACT and t >= self._t_start:
             self.state = OVER_UP if self.strategy == "over" else SEARCH
         if self.state == SEARCH:
+            # Squeezing until the stream comes is watched all along, not in intermittent looks.
             self.intent += c.search_ml_s * dt
-            if t >= self._next_look:
-                self._next_look = t + self._interval()
-                if self._judge(t) >= c.break_flow_g_s:
-                    self._begin_regulating(t)
+            if self._seen_at(t - pp.delay_s) * self._over_bias >= c.break_flow_g_s:
+                self._begin_regulating(t)
         elif self.state == OVER_UP:
             self.intent += pp.max_speed_ml_s * dt
             if self._seen_at(t - pp.delay_s) * self._over_bias >= c.over_factor * self.target:
@@ -277,9 +284,13 @@ class HandModel:
 
         # The hand: a lag behind the intended squeeze, never faster than the hand can press.
         if dt > 0.0:
-            move = (goal - self.hand) * min(1.0, dt / pp.tau_s)
-            lim = pp.max_speed_ml_s * dt
-            self.hand += min(lim, max(-lim, move))
+            if self.state == RELAXED:
+                # Letting go is quick: the hand opens and the walls spring back.
+                self.hand += (goal - self.hand) * min(1.0, dt / c.release_tau_s)
+            else:
+                move = (goal - self.hand) * min(1.0, dt / pp.tau_s)
+                lim = pp.max_speed_ml_s * dt
+                self.hand += min(lim, max(-lim, move))
             k = dt / c.drift_tau_s
             self.drift += -self.drift * k + math.sqrt(2.0 * k) * self.rng.normal()
             self._tremor_phase += 2.0 * math.pi * c.tremor_hz * dt

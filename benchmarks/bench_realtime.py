@@ -1,0 +1,73 @@
+"""Real-time pacing: the control loop at 15 Hz on the wall clock, frames being written.
+
+Runs `collect --agent pi --realtime` on the simulated rig (camera frames written by the background
+writer) until about `--seconds` of control ticks have been recorded, then reads every trial's
+/timing datasets and reports |actual - scheduled| per tick and the overruns.
+Target: p99 <= 0.25 ms, zero overruns.  With --check, exits 1 when missed.
+
+    .venv/bin/python benchmarks/bench_realtime.py [--seconds 120] [--display] [--check]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from squeezelab.agents.base import make_agent
+from squeezelab.config import load_config
+from squeezelab.episodes import TIMING_ACTUAL, TIMING_SCHEDULED, TIMING_TICK, list_episodes
+from squeezelab.session import run_collection
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=120.0, help="seconds of 15 Hz control to measure")
+    ap.add_argument("--display", action="store_true", help="with the rich live display running")
+    ap.add_argument("--check", action="store_true")
+    a = ap.parse_args()
+    # One long trial: no stop at 25 g, the maximum duration set to the measuring time.
+    cfg = load_config(None, sets=[
+        "rig.clock=realtime", f"protocol.max_duration_s={a.seconds}", "protocol.s_max_g=100000",
+        "protocol.p_init_window_pa=[-2500.0, -2400.0]", "sim.devices.arm.grasp_s=0.5",
+        "sim.devices.arm.lift_s=0.5", "sim.devices.arm.turn_s=0.5", "protocol.settle_s=0.5",
+        "sim.bottle.fill_g=340", "safety.w_min_mm=5",
+    ])
+    out = Path(tempfile.mkdtemp(prefix="bench-rt-"))
+    try:
+        console = None
+        if a.display:
+            from rich.console import Console
+            console = Console(stderr=True)
+        agent = make_agent("pi", cfg)
+        o = asyncio.run(run_collection(cfg, agent, out, trials=1, bottles=None, live=a.display, console=console))
+        late, ticks, skipped = [], 0, 0
+        for p in list_episodes(out):
+            with h5py.File(p, "r") as f:
+                late.append(np.abs(f[TIMING_ACTUAL][...] - f[TIMING_SCHEDULED][...]))
+                idx = f[TIMING_TICK][...]
+                skipped += int((np.diff(idx) - 1).sum()) if len(idx) > 1 else 0
+                ticks += len(idx)
+                frames = f["observations/images/wrist"].shape[0]
+        late_ms = np.concatenate(late) * 1e3
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+    p50, p99, mx = np.percentile(late_ms, 50), np.percentile(late_ms, 99), late_ms.max()
+    hit = p99 <= 0.25 and o.overruns == 0
+    print(f"# real-time pacing at 15 Hz, {ticks} ticks ({ticks / 15:.0f} s), {frames} frames written, "
+          f"display {'on' if a.display else 'off'}; {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}")
+    print(f"|actual - scheduled|: p50 {p50:.3f} ms, p99 {p99:.3f} ms, max {mx:.3f} ms; "
+          f"overruns {o.overruns} (skipped ticks {skipped})   target p99 <= 0.25 ms, 0 overruns: "
+          f"{'met' if hit else 'MISSED'}")
+    return 0 if hit or not a.check else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
