@@ -31,14 +31,16 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=120.0, help="seconds of 15 Hz control to measure")
     ap.add_argument("--display", action="store_true", help="with the rich live display running")
+    ap.add_argument("--rt-priority", type=int, default=0, help="rig.rt_priority (SCHED_FIFO; needs root)")
     ap.add_argument("--check", action="store_true")
+    ap.add_argument("--verbose", "-v", action="store_true", help="list the late ticks")
     a = ap.parse_args()
     # One long trial: no stop at 25 g, the maximum duration set to the measuring time.
     cfg = load_config(None, sets=[
         "rig.clock=realtime", f"protocol.max_duration_s={a.seconds}", "protocol.s_max_g=100000",
         "protocol.p_init_window_pa=[-2500.0, -2400.0]", "sim.devices.arm.grasp_s=0.5",
         "sim.devices.arm.lift_s=0.5", "sim.devices.arm.turn_s=0.5", "protocol.settle_s=0.5",
-        "sim.bottle.fill_g=340", "safety.w_min_mm=5",
+        "sim.bottle.fill_g=340", "safety.w_min_mm=5", f"rig.rt_priority={a.rt_priority}",
     ])
     out = Path(tempfile.mkdtemp(prefix="bench-rt-"))
     try:
@@ -51,7 +53,10 @@ def main() -> int:
         late, ticks, skipped = [], 0, 0
         for p in list_episodes(out):
             with h5py.File(p, "r") as f:
-                late.append(np.abs(f[TIMING_ACTUAL][...] - f[TIMING_SCHEDULED][...]))
+                lt = np.abs(f[TIMING_ACTUAL][...] - f[TIMING_SCHEDULED][...])
+                late.append(lt)
+                if a.verbose:
+                    print("late ticks (>0.25 ms):", [(int(i), round(float(x) * 1e3, 2)) for i, x in zip(f[TIMING_TICK][...], lt) if x > 2.5e-4])
                 idx = f[TIMING_TICK][...]
                 skipped += int((np.diff(idx) - 1).sum()) if len(idx) > 1 else 0
                 ticks += len(idx)

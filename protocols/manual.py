@@ -165,6 +165,8 @@ class ManualProtocol:
         self.stop_reason: str | None = None
         self.stop_detail = ""
         self.rows = 0
+        #: Every state entered, in order (for the log and the tests).
+        self.trace: list[ManualState] = []
 
     @property
     def person(self) -> int:
@@ -185,6 +187,7 @@ class ManualProtocol:
         try:
             while state is not ManualState.DONE:
                 self.status.state = state  # type: ignore[assignment] - the display reads .value
+                self.trace.append(state)
                 if self.control.stop_requested and state not in (ManualState.RECORD, ManualState.FINISH_TRIAL):
                     state = await self._stop()
                     continue
@@ -192,6 +195,8 @@ class ManualProtocol:
         finally:
             if self.writer is not None:
                 await self._close_trial(self.stop_reason or "interrupted", self.stop_detail or "run aborted")
+        self.trace.append(ManualState.DONE)
+        self.status.state = ManualState.DONE  # type: ignore[assignment]
         return self.status
 
     # ------------------------------------------------------------------ states
@@ -438,6 +443,7 @@ class ManualOutcome:
     status: RunStatus
     interrupted: bool
     sim_seconds: float
+    trace: list[ManualState]
 
 
 async def run_manual(
@@ -459,7 +465,7 @@ async def run_manual(
     from squeezelab.rig import build_rig
 
     seed = cfg.seed if seed is None else seed
-    clock = make_clock(cfg.rig.realtime)
+    clock = make_clock(cfg.rig.realtime, cfg.rig.rt_priority)
     rig = build_rig(cfg, clock, seed, kinds=MANUAL_KINDS)
     control = RunControl()
     await rig.connect()
@@ -505,4 +511,5 @@ async def run_manual(
         if installed:
             loop.remove_signal_handler(signal.SIGINT)
         await rig.close()
-    return ManualOutcome(status=status, interrupted=control.stop_requested, sim_seconds=clock.now() - t_start)
+    return ManualOutcome(status=status, interrupted=control.stop_requested, sim_seconds=clock.now() - t_start,
+                         trace=protocol.trace)

@@ -149,7 +149,8 @@ class RealtimeClock(Clock):
 
     realtime = True
 
-    def __init__(self, spin_s: float = 0.003, switch_interval_s: float | None = 1e-4) -> None:
+    def __init__(self, spin_s: float = 0.003, switch_interval_s: float | None = 1e-4,
+                 rt_priority: int = 0) -> None:
         super().__init__()
         self.spin_s = spin_s
         self._t0 = time.perf_counter()
@@ -158,6 +159,25 @@ class RealtimeClock(Clock):
         # default).  A short interval keeps deadlines sharp.
         if switch_interval_s is not None:
             sys.setswitchinterval(switch_interval_s)
+        self.rt_priority = 0
+        if rt_priority > 0:
+            self.rt_priority = self._set_fifo(rt_priority)
+
+    @staticmethod
+    def _set_fifo(priority: int) -> int:
+        """Run the calling (event-loop) thread under SCHED_FIFO, so other processes
+        cannot preempt it in the middle of a deadline.  Needs root or CAP_SYS_NICE;
+        without them the clock runs at normal priority and says so."""
+        import logging
+        import os
+
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            return priority
+        except (AttributeError, PermissionError, OSError) as e:
+            logging.getLogger(__name__).warning(
+                "real-time priority %d not granted (%s): running at normal priority", priority, e)
+            return 0
 
     def now(self) -> float:
         return time.perf_counter() - self._t0
@@ -258,5 +278,5 @@ class VirtualClock(Clock):
             return
 
 
-def make_clock(realtime: bool) -> Clock:
-    return RealtimeClock() if realtime else VirtualClock()
+def make_clock(realtime: bool, rt_priority: int = 0) -> Clock:
+    return RealtimeClock(rt_priority=rt_priority) if realtime else VirtualClock()

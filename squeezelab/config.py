@@ -303,6 +303,10 @@ class RigConfig(Strict):
     refill: Literal["auto", "prompt"] = Field(
         "auto", description="auto: the simulator refills the bottle; prompt: ask the operator"
     )
+    rt_priority: int = Field(
+        0, ge=0, le=99,
+        description="SCHED_FIFO priority of the control thread on the real-time clock (0: normal; needs root or CAP_SYS_NICE)",
+    )
 
     DEVICE_FIELDS: ClassVar[tuple[str, ...]] = ("pressure", "scale", "tactile", "camera", "gripper", "arm", "trigger")
 
@@ -500,33 +504,34 @@ class HandModelCfg(Strict):
     paper's manual set (34 trials from 5 people; best sigma 105 Pa, some above 1000 Pa).
 
     A pair ``(best, worst)`` is the value for the most and the least skilled person;
-    each person's skill is drawn from the seed and interpolates between the two.
+    each person's skill (0 worst .. 1 best; successive people follow a golden-ratio
+    sequence from a seeded start) interpolates between the two.
     Volumes are the hand's squeeze of the bottle (mL)."""
 
     rate_hz: PositiveFloat = Field(100.0, description="how often the hand is updated (Hz)")
     turn_s: PositiveFloat = Field(1.0, description="a person turns the bottle over in this long (s)")
     skill_jitter: NonNegFloat = Field(0.05, description="random part of each person's skill (0 worst .. 1 best)")
     reaction_s: Span = Field((0.2, 0.5), description="from the start prompt to the first squeeze (s), best .. worst")
-    target_flow_g_s: Span = Field((2.0, 4.5), description="the flow a person aims for (g/s), best .. worst (the skilled aim lower)")
+    target_flow_g_s: Span = Field((2.5, 6.0), description="the flow a person aims for (g/s), best .. worst (the skilled aim lower)")
     target_person_sd: NonNegFloat = Field(0.15, description="log-sd of that aim from person to person")
     target_sd: NonNegFloat = Field(0.15, description="log-sd of a person's aim from trial to trial")
     delay_s: Span = Field((0.25, 0.45), description="perception delay (s), best .. worst")
-    judge_sd: Span = Field((0.12, 0.3), description="log-sd of the noise on the judged flow, best .. worst")
+    judge_sd: Span = Field((0.11, 0.25), description="log-sd of the noise on the judged flow, best .. worst")
     interval_s: Span = Field((0.5, 1.5), description="time between corrections of the best person, uniform in [low, high] (s)")
     slowness: Span = Field((1.0, 1.8), description="factor on those intervals, best .. worst (a hand needs more force)")
-    gain_ml_per_g_s: Span = Field((1.4, 2.6), description="squeeze change per g/s of judged error (mL), best .. worst")
+    gain_ml_per_g_s: Span = Field((1.0, 2.6), description="squeeze change per g/s of judged error (mL), best .. worst")
     gain_sd: NonNegFloat = Field(0.35, description="log-sd of one correction's size")
-    min_step_ml: Span = Field((0.4, 1.2), description="the smallest correction a hand makes (mL), best .. worst")
-    rate_gain: NonNegFloat = Field(0.4, description="change of the steady squeeze rate per g/s of error, per correction (mL/s)")
+    min_step_ml: Span = Field((0.3, 1.2), description="the smallest correction a hand makes (mL), best .. worst")
+    rate_gain: NonNegFloat = Field(0.15, description="change of the steady squeeze rate per g/s of error, per correction (mL/s)")
     rate_prior: Span = Field((0.8, 0.5), description="steady squeeze rate at the start, as a share of the aimed flow, best .. worst")
     hand_tau_s: Span = Field((0.12, 0.25), description="lag of the hand behind the intended squeeze (s), best .. worst")
     max_speed_ml_s: Span = Field((25.0, 12.0), description="fastest squeeze or correction (mL/s), best .. worst")
     release_tau_s: PositiveFloat = Field(0.1, description="letting go: the hand opens (and the walls spring back) this fast (s)")
-    tremor_ml: Span = Field((0.08, 0.35), description="amplitude of the tremor (mL), best .. worst")
+    tremor_ml: Span = Field((0.1, 0.35), description="amplitude of the tremor (mL), best .. worst")
     tremor_hz: PositiveFloat = Field(8.0, description="frequency of the tremor (Hz)")
-    drift_ml: Span = Field((0.1, 0.5), description="sd of the slow wander of the grip (mL), best .. worst")
+    drift_ml: Span = Field((0.08, 0.5), description="sd of the slow wander of the grip (mL), best .. worst")
     drift_tau_s: PositiveFloat = Field(1.5, description="time constant of that wander (s)")
-    search_ml_s: PositiveFloat = Field(4.0, description="from zero flow: squeeze at this rate until a stream shows (mL/s)")
+    search_ml_s: PositiveFloat = Field(10.0, description="from zero flow: squeeze at this rate until a stream shows (mL/s)")
     break_flow_g_s: PositiveFloat = Field(0.45, description="below this flow the stream breaks into drops (g/s)")
     max_squeeze_ml: PositiveFloat = Field(150.0, description="the most a hand can squeeze out of the bottle's volume (mL)")
     strategy_best: tuple[float, float, float, float] = Field(
@@ -534,10 +539,10 @@ class HandModelCfg(Strict):
     strategy_worst: tuple[float, float, float, float] = Field(
         (0.25, 0.3, 0.25, 0.2), description="the same for the least skilled person")
     pulse_hz: Span = Field((0.6, 1.5), description="pumping frequency of the pulsing strategy, uniform (Hz)")
-    pulse_ml: Span = Field((2.0, 12.0), description="pumping depth, uniform (mL)")
+    pulse_ml: Span = Field((1.5, 8.0), description="pumping depth, uniform (mL)")
     ramp_error: Span = Field((0.6, 1.6), description="ramp strategy: the steady rate guessed, as a share of the aimed flow")
     ramp_interval_s: Span = Field((2.5, 4.0), description="ramp strategy: the rare corrections come this far apart (s)")
-    over_factor: PositiveFloat = Field(2.5, description="over-squeeze: first squeeze to this multiple of the aimed flow ...")
+    over_factor: PositiveFloat = Field(1.8, description="over-squeeze: first squeeze to this multiple of the aimed flow ...")
     over_hold_s: NonNegFloat = Field(0.5, description="... hold it this long, then relax into steady squeezing (s)")
     fatigue_trial: NonNegFloat = Field(0.5, description="tremor and wander grow by this share over a 10 s trial")
     fatigue_bottle: NonNegFloat = Field(0.08, description="tremor, wander and slowness grow by this share per trial of the bottle")

@@ -50,7 +50,7 @@ async def run_collection(
     """Run the collection protocol with ``agent``.  ``setup(rig)`` may plug extra
     behaviour into the rig before it starts (e.g. a simulated operator)."""
     seed = cfg.seed if seed is None else seed
-    clock = make_clock(cfg.rig.realtime)
+    clock = make_clock(cfg.rig.realtime, cfg.rig.rt_priority)
     rig = build_rig(cfg, clock, seed, trigger=needs_trigger)
     control = RunControl()
     await rig.connect()

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import asyncio
+import functools
 import math
 import sys
 from pathlib import Path
-from typing import Optional
+from typing import Any, Callable, Optional
 
 import numpy as np
 import typer
@@ -76,7 +77,7 @@ def collect(
     a = make_agent(agent, cfg, speed=speed)
     p_init_mode = cfg.agents.constant.p_init if agent == "constant" else None
     attrs: dict = {"speed_mm_s": a.speed} if agent == "constant" else {}
-    setup = None
+    setup: Callable[[Any], Any] | None = None
     keyboard = None
     live = not quiet
     if agent == "teleop":
@@ -94,8 +95,8 @@ def collect(
         elif op == "model":
             from squeezelab.sim.operator import plug_operator
 
-            def setup(rig) -> None:  # noqa: F811 - the simulated operator squeezes the simulated trigger
-                plug_operator(rig, cfg.sim.operator)
+            # The simulated operator squeezes the simulated trigger.
+            setup = functools.partial(plug_operator, cfg=cfg.sim.operator)
     try:
         outcome = asyncio.run(run_collection(
             cfg, a, out, trials=trials, bottles=bottles, console=console, live=live,
@@ -146,8 +147,8 @@ def _collect_manual(cfg, out: Path, *, people: Optional[int], trials: Optional[i
     if cfg.rig.pressure.driver == "sim":
         from squeezelab.sim.hand import plug_people
 
-        def setup(rig) -> None:  # the simulated people squeeze the simulated bottle
-            plug_people(rig, cfg.sim.hand)
+        # Simulated people squeeze the simulated bottle; a real bottle is squeezed by real people.
+        setup = functools.partial(plug_people, cfg=cfg.sim.hand)
     outcome = asyncio.run(run_manual(cfg, out, people=n_people, trials=trials, console=console, live=not quiet,
                                      setup=setup))
     results = outcome.status.results

@@ -19,6 +19,7 @@ from typing import Any, Optional
 
 import numpy as np
 import typer
+from rich.markup import escape
 
 from squeezelab.cli import app, console, err_console
 
@@ -35,7 +36,7 @@ def _parse_size(text: Optional[str]) -> Optional[tuple[int, int]]:
 
 
 def _fail(message: str, code: int) -> typer.Exit:
-    err_console.print(f"[red]error:[/] {message}", highlight=False, markup=True)
+    err_console.print(f"[red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     return typer.Exit(code)
 
 
