@@ -659,7 +659,7 @@ class ACTConfig(Strict):
     weight_decay: NonNegFloat = 1e-4
     grad_clip_norm: NonNegFloat = Field(10.0, description="max gradient norm; 0 = no clipping")
     # training schedule
-    steps: int = Field(3000, ge=1, description="optimiser steps (default sized for ~35 min on 2 CPU cores)")
+    steps: int = Field(2500, ge=1, description="optimiser steps (sized for ~32 min on 2 CPU cores at 72x96)")
     batch_size: int = Field(8, ge=1)
     val_fraction: Fraction = Field(0.2, description="share of trials held out for validation")
     val_every: int = Field(250, ge=1, description="steps between validations (and best.pt)")

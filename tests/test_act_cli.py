@@ -61,7 +61,7 @@ def test_mismatched_checkpoint_is_refused_exit_2(act_ckpt, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert "trained on 24x32 images" in err and "48x64" in err
     assert len(err.splitlines()) == 1
-    assert not list_episodes(tmp_path / "e") if (tmp_path / "e").exists() else True
+    assert not (tmp_path / "e").exists() or not list_episodes(tmp_path / "e")   # nothing was run
 
 
 def test_bad_checkpoint_and_data_errors(tmp_path, capsys):

@@ -181,7 +181,7 @@ def test_loss_falls_on_a_tiny_dataset(act_data):
     before = executed_l1()
     losses = []
     for _ in range(60):
-        b = {k: torch.from_numpy(v) for k, v in ds.batch(rng.integers(0, len(ds), 16)).items()}
+        b = {k: torch.from_numpy(v) for k, v in ds.batch(rng.integers(0, len(ds), 8)).items()}
         parts = act_loss(m(b["images"], b["state"], b["actions"], b["is_pad"]),
                          m.normalise_actions(b["actions"]), b["is_pad"], cfg.kl_weight)
         opt.zero_grad()

@@ -25,7 +25,7 @@ from squeezelab.episodes import PHASE_REGULATE  # noqa: E402
 from squeezelab.loop import ControlLoop, RunControl  # noqa: E402
 from squeezelab.rig import build_rig  # noqa: E402
 from squeezelab.safety import SafeGripper  # noqa: E402
-from test_act_support import CAMERA, act_ckpt, act_data  # noqa: E402,F401
+from test_act_support import CAMERA, act_ckpt, act_data  # noqa: E402,F401  (act_ckpt needs act_data)
 
 SLOW_STEPS = (3, 9)        # agent calls that take SLOW_S extra
 SLOW_S = 0.165             # 2.5 periods at 15 Hz: exactly one whole deadline is missed

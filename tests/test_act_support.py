@@ -68,15 +68,24 @@ def train_tiny(data: Path, out: Path, **kw):
                               pretrained_backbone=pretrained, quiet=True))
 
 
+# Each test module imports these fixtures, which makes each module its own fixture
+# definition; the cache below makes the session really share one dataset and one checkpoint.
+_CACHE: dict[str, Path] = {}
+
+
 @pytest.fixture(scope="session")
 def act_data(tmp_path_factory) -> Path:
     """Three complete PI trials with 24x32 images."""
-    return collect(tmp_path_factory.mktemp("act_data") / "pi")
+    if "data" not in _CACHE:
+        _CACHE["data"] = collect(tmp_path_factory.mktemp("act_data") / "pi")
+    return _CACHE["data"]
 
 
 @pytest.fixture(scope="session")
 def act_ckpt(act_data, tmp_path_factory) -> Path:
-    """A checkpoint folder trained for a few steps on :func:`act_data`."""
-    out = tmp_path_factory.mktemp("act_ckpt") / "ckpt"
-    train_tiny(act_data, out, steps=4, val_every=2, save_every=2)
-    return out
+    """A checkpoint folder trained for a few steps on :func:`act_data` (tests must not modify it)."""
+    if "ckpt" not in _CACHE:
+        out = tmp_path_factory.mktemp("act_ckpt") / "ckpt"
+        train_tiny(act_data, out, steps=4, val_every=2, save_every=2)
+        _CACHE["ckpt"] = out
+    return _CACHE["ckpt"]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
@@ -20,7 +19,7 @@ from squeezelab.agents.act.data import (  # noqa: E402
     ChunkDataset, DatasetError, ShardedSampler, compute_stats, regulation_slice, scan, split,
 )
 from squeezelab.agents.act.train import TrainError  # noqa: E402
-from squeezelab.episodes import ACTION, QPOS, TIME, list_episodes, read_episode  # noqa: E402
+from squeezelab.episodes import list_episodes, read_episode  # noqa: E402
 from test_act_support import CAMERA, act_ckpt, act_data, collect, tiny_toml, train_tiny  # noqa: E402,F401
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -152,6 +151,8 @@ def test_resume_continues_exactly(act_data, tmp_path):
 def test_resume_needs_last_pt_and_the_same_data(act_data, act_ckpt, tmp_path):
     with pytest.raises(TrainError, match="no last.pt"):
         train_tiny(act_data, tmp_path / "empty", steps=2, resume=True)
+    with pytest.raises(TrainError, match="already holds checkpoints: --resume"):
+        train_tiny(act_data, act_ckpt, steps=2)             # a fresh run never overwrites one
     other = collect(tmp_path / "other", trials=2, seed=5)
     with pytest.raises(TrainError, match="trained on datasets"):
         train_tiny(other, act_ckpt, steps=8, resume=True)

@@ -30,7 +30,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from squeezelab.episodes import (
-    ACTION, IMAGES, PHASE, PHASE_REGULATE, QPOS, QPOS_NAMES, STATE_DIM, EpisodeError, dataset_id, list_episodes,
+    IMAGES, PHASE_REGULATE, QPOS_NAMES, STATE_DIM, EpisodeError, dataset_id, list_episodes,
     open_episode, read_episode,
 )
 

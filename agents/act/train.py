@@ -270,6 +270,8 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
         if ckpt.optimizer is None:
             raise TrainError(f"--resume: {last} holds no optimiser state")
         cfg = ACTConfig.model_validate(ckpt.meta["config"])
+    elif (out / LAST).exists() or (out / BEST).exists():
+        raise TrainError(f"{out} already holds checkpoints: --resume to continue that run, or choose another --out")
     total_steps = opts.steps if opts.steps is not None else cfg.steps
     precision = resolve_precision(cfg.precision, device)
 
@@ -373,7 +375,11 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
             save_checkpoint(out / LAST, model.state_dict(), meta_now("last", loss),
                             optimizer=optimizer.state_dict(), rng=rng)
 
+    best_written = ckpt is not None and (out / BEST).is_file()
+
     def save_best(loss: float) -> None:
+        nonlocal best_written
+        best_written = True
         if dist.main:
             save_checkpoint(out / BEST, model.state_dict(), meta_now("best", loss))
 
@@ -448,7 +454,7 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
     if dist.main:
         if saved_at != step:
             save_last(loss_value)
-        if val_ds is None or not (out / BEST).is_file():
+        if val_ds is None or not best_written:     # no validation (yet): the final weights
             save_best(loss_value)
         if interrupted:
             say(f"[yellow]{stop.signal_name or 'stop'}: stopped at step {step}; saved {out / LAST} "

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import os
 import re
 from pathlib import Path
 from typing import Any, Optional
@@ -64,7 +65,7 @@ def train(
     pretrained_backbone: Optional[Path] = typer.Option(
         None, "--pretrained-backbone", help="torchvision ResNet18 state dict file (never downloaded)"),
     precision: Optional[str] = typer.Option(None, "--precision", help="auto | fp32 | bf16 (default: auto)"),
-    config: Optional[Path] = typer.Option(None, "--config", "-c", help="config TOML; its [agents.act] is used"),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="config TOML; its agents.act table is used"),
     set_: list[str] = typer.Option([], "--set", help="override a config value, e.g. agents.act.lr=3e-5"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar; a line per validation"),
 ) -> int:
@@ -103,6 +104,8 @@ def train(
         raise _fail(str(e), 1) from None
     except (mod.TrainError, RuntimeSetupError, CheckpointError) as e:
         raise _fail(str(e), 2) from None
+    if int(os.environ.get("RANK", "0")) != 0:          # under torchrun only rank 0 reports
+        return 0
     best = "—" if not math.isfinite(result.best_val_l1) else f"{result.best_val_l1:.4f} at step {result.best_step}"
     console.print(f"{'stopped' if result.interrupted else 'done'}: step {result.step}, last loss "
                   f"{result.last_loss:.4f}, best validation L1 {best}; {result.samples_per_s:.1f} samples/s; "
