@@ -35,13 +35,14 @@ def main() -> int:
     ap.add_argument("--check", action="store_true")
     ap.add_argument("--verbose", "-v", action="store_true", help="list the late ticks")
     a = ap.parse_args()
-    # One long trial: no stop at 25 g, the maximum duration set to the measuring time.
+    # Ordinary PI trials (about 20 s of 15 Hz control each) until --seconds of ticks are recorded;
+    # the arm moves between them are shortened, they are not what is measured.
     cfg = load_config(None, sets=[
-        "rig.clock=realtime", f"protocol.max_duration_s={a.seconds}", "protocol.s_max_g=100000",
-        "protocol.p_init_window_pa=[-2500.0, -2400.0]", "sim.devices.arm.grasp_s=0.5",
-        "sim.devices.arm.lift_s=0.5", "sim.devices.arm.turn_s=0.5", "protocol.settle_s=0.5",
-        "sim.bottle.fill_g=340", "safety.w_min_mm=5", f"rig.rt_priority={a.rt_priority}",
+        "rig.clock=realtime", "sim.devices.arm.grasp_s=0.5", "sim.devices.arm.lift_s=0.5",
+        "sim.devices.arm.turn_s=0.5", "sim.devices.arm.place_s=0.5", "protocol.settle_s=0.5",
+        "protocol.equalise_s=0.3", f"rig.rt_priority={a.rt_priority}",
     ])
+    trials = int(a.seconds / 17.0) + 1
     out = Path(tempfile.mkdtemp(prefix="bench-rt-"))
     try:
         console = None
@@ -49,27 +50,25 @@ def main() -> int:
             from rich.console import Console
             console = Console(stderr=True)
         agent = make_agent("pi", cfg)
-        o = asyncio.run(run_collection(cfg, agent, out, trials=1, bottles=None, live=a.display, console=console))
-        late, ticks, skipped = [], 0, 0
+        o = asyncio.run(run_collection(cfg, agent, out, trials=trials, bottles=None, live=a.display, console=console))
+        late, ticks, frames = [], 0, 0
         for p in list_episodes(out):
             with h5py.File(p, "r") as f:
                 lt = np.abs(f[TIMING_ACTUAL][...] - f[TIMING_SCHEDULED][...])
                 late.append(lt)
                 if a.verbose:
                     print("late ticks (>0.25 ms):", [(int(i), round(float(x) * 1e3, 2)) for i, x in zip(f[TIMING_TICK][...], lt) if x > 2.5e-4])
-                idx = f[TIMING_TICK][...]
-                skipped += int((np.diff(idx) - 1).sum()) if len(idx) > 1 else 0
-                ticks += len(idx)
-                frames = f["observations/images/wrist"].shape[0]
+                ticks += f[TIMING_TICK].shape[0]
+                frames += f["observations/images/wrist"].shape[0]
         late_ms = np.concatenate(late) * 1e3
     finally:
         shutil.rmtree(out, ignore_errors=True)
     p50, p99, mx = np.percentile(late_ms, 50), np.percentile(late_ms, 99), late_ms.max()
     hit = p99 <= 0.25 and o.overruns == 0
-    print(f"# real-time pacing at 15 Hz, {ticks} ticks ({ticks / 15:.0f} s), {frames} frames written, "
+    print(f"# real-time pacing at 15 Hz, {ticks} ticks ({ticks / 15:.0f} s) in {trials} PI trials, {frames} frames written, "
           f"display {'on' if a.display else 'off'}; {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}")
     print(f"|actual - scheduled|: p50 {p50:.3f} ms, p99 {p99:.3f} ms, max {mx:.3f} ms; "
-          f"overruns {o.overruns} (skipped ticks {skipped})   target p99 <= 0.25 ms, 0 overruns: "
+          f"overruns {o.overruns}   target p99 <= 0.25 ms, 0 overruns: "
           f"{'met' if hit else 'MISSED'}")
     return 0 if hit or not a.check else 1
 

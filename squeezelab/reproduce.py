@@ -130,7 +130,7 @@ class Study:
         upstream = {"train_pi": ["pi"], "train_teleop": ["teleop"], "eval_pi": ["train_pi"],
                     "eval_teleop": ["train_teleop"], "report": [s for s in STAGES if s != "report"]}.get(stage, [])
         key = json.dumps({"stage": stage, "sizes": sizes, "seed": self.seed, "config": self.cfg.to_json(),
-                          "upstream": [self.records[u].params if u in self.records else None for u in upstream]},
+                          "upstream": [self.params(u) for u in upstream]},
                          sort_keys=True)
         return hashlib.sha256(key.encode()).hexdigest()[:16]
 

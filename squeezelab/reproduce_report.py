@@ -11,7 +11,7 @@ import numpy as np
 from squeezelab import __version__
 from squeezelab.episodes import list_episodes, read_episode
 from squeezelab.metrics import sigma
-from squeezelab.scoring import bootstrap_auc, gaussian_p_better
+from squeezelab.scoring import auc_better, bootstrap_auc, gaussian_p_better
 
 if TYPE_CHECKING:
     from squeezelab.reproduce import Study
@@ -77,7 +77,8 @@ def write_report(study: "Study") -> Path:
     w("## Π_PI against Π_Teleop\n")
     if len(a) >= 2 and len(b) >= 2:
         g = gaussian_p_better(float(a.mean()), float(a.std(ddof=1)), float(b.mean()), float(b.std(ddof=1)))
-        auc, lo, hi = bootstrap_auc(a, b)
+        auc = auc_better(a, b)
+        lo, hi = bootstrap_auc(a, b)
         w("| P[Π_PI scores better than Π_Teleop] | ours | paper |")
         w("|---|---|---|")
         w(f"| Gaussian, Φ((μ_T − μ_PI) / √(σ_PI² + σ_T²)) | {g:.0%} | {PAPER_P_PI_BETTER:.0%} |")

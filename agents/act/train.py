@@ -36,7 +36,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Callable, Any, Iterator
 
 import numpy as np
 from rich.console import Console
@@ -70,6 +70,8 @@ class TrainOptions:
     pretrained_backbone: Path | None = None
     quiet: bool = False
     console: Console | None = None
+    #: called as progress(step, total) after every step (e.g. by `squeezelab reproduce`'s display)
+    progress: Callable[[int, int], None] | None = None
 
 
 @dataclass
@@ -428,6 +430,8 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
                 raise TrainError(f"loss is {loss_value} at step {step} (last.pt saved); lower lr or check the data")
             sps = (step - start_step) / max(time.perf_counter() - t_start, 1e-9)
             progress.update(task, completed=step, loss=loss_value, sps=sps)
+            if opts.progress is not None and dist.main:
+                opts.progress(step, total_steps)
             last_step = step == total_steps
             if dist.main and (step % cfg.val_every == 0 or last_step):
                 entry = {"step": float(step), "loss": loss_value, "l1": float(losses["l1"].detach()),
