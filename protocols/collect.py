@@ -45,6 +45,7 @@ from typing import Any, Callable
 import numpy as np
 
 from squeezelab.agents.base import Agent, Observation, TrialContext
+from squeezelab.agents.constant import ConstantSpeedAgent
 from squeezelab.config import Config
 from squeezelab.episodes import (
     PHASE_REGULATE, PHASE_SQUEEZE, EpisodeWriter, episode_name, manifest_entry, next_episode_index,
@@ -52,6 +53,7 @@ from squeezelab.episodes import (
 )
 from squeezelab.loop import ControlLoop, Recorder, RunControl
 from squeezelab.metrics import DISCARD_S, scale_fit, sigma
+from squeezelab.protocols.common import bottle_is_empty, mean_pressure
 from squeezelab.rig import Rig
 from squeezelab.safety import SafeGripper
 
@@ -76,24 +78,6 @@ class State(enum.Enum):
     PLACE = "place"
     REFILL = "refill"
     DONE = "done"
-
-
-class SqueezeToPressure:
-    """The protocol's own 'agent' for the initial squeeze: close at a fixed speed.
-    The phase ends (``ControlLoop.run(end=...)``) once the pressure reaches P_init."""
-
-    name = "squeeze"
-    privileged = True
-
-    def __init__(self, speed_mm_s: float) -> None:
-        self.speed = speed_mm_s
-        self.ts = math.nan
-
-    def reset(self, context: TrialContext) -> None:
-        self.ts = context.control_period
-
-    def act(self, obs: Observation) -> float:
-        return -self.speed * self.ts
 
 
 @dataclass
@@ -240,11 +224,8 @@ class CollectProtocol:
         return State.REFILL_CHECK
 
     async def refill_check(self) -> State:
-        head = self.p_inverted - self.p_upright
-        self.status.message = f"inverted - upright = {head:.0f} Pa"
-        if not math.isfinite(head) or head < self.p.empty_threshold_pa:
-            return State.EMPTY
-        return State.PREPARE
+        empty, self.status.message = bottle_is_empty(self.p_inverted, self.p_upright, self.p.empty_threshold_pa)
+        return State.EMPTY if empty else State.PREPARE
 
     async def prepare(self) -> State:
         p_rest = self.p_inverted
@@ -293,7 +274,8 @@ class CollectProtocol:
         latest = self.rig.pressure.pressure.latest()
         if latest is not None and latest.value >= ctx.p_init:
             return State.REGULATE             # already there: start from rest
-        squeezer = SqueezeToPressure(self.p.squeeze_speed_mm_s)
+        # The protocol's own squeeze: a constant closing speed until P_init is reached.
+        squeezer = ConstantSpeedAgent(self.p.squeeze_speed_mm_s)
         squeezer.reset(ctx)
         res = await self.loop.run(
             squeezer, self.ticker, phase=PHASE_SQUEEZE, t_origin=self.trial_start,
@@ -387,12 +369,7 @@ class CollectProtocol:
         return None
 
     async def _mean_pressure(self, seconds: float) -> float:
-        """Mean of the pressure notifications that arrive within ``seconds`` (NaN if none)."""
-        stream = self.rig.pressure.pressure
-        stream.drain()
-        await self.clock.sleep(seconds)
-        seen = [s.value for s in stream.drain()]
-        return float(np.mean(seen)) if seen else math.nan
+        return await mean_pressure(self.clock, self.rig.pressure.pressure, seconds)
 
     async def _close_trial(self, reason: str, detail: str) -> None:
         writer, self.writer = self.writer, None

@@ -41,17 +41,13 @@ the sensor is fresh again the person is asked to start over from upright.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import enum
 import logging
 import math
-import signal
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable
-
-import numpy as np
 
 from squeezelab.agents.base import Agent
 from squeezelab.config import Config
@@ -62,6 +58,7 @@ from squeezelab.episodes import (
 from squeezelab.loop import LiveStats, RunControl
 from squeezelab.metrics import DISCARD_S, sigma
 from squeezelab.protocols.collect import RunStatus, TrialResult
+from squeezelab.protocols.common import bottle_is_empty, mean_pressure
 from squeezelab.rig import Rig
 
 log = logging.getLogger(__name__)
@@ -235,11 +232,8 @@ class ManualProtocol:
         return ManualState.EMPTY_CHECK
 
     async def empty_check(self) -> ManualState:
-        head = self.p_inverted - self.p_upright
-        self.status.message = f"inverted - upright = {head:.0f} Pa"
-        if not math.isfinite(head) or head < self.p.empty_threshold_pa:
-            return ManualState.EMPTY
-        return ManualState.PROMPT
+        empty, self.status.message = bottle_is_empty(self.p_inverted, self.p_upright, self.p.empty_threshold_pa)
+        return ManualState.EMPTY if empty else ManualState.PROMPT
 
     async def prompt(self) -> ManualState:
         self.trial_in_bottle += 1
@@ -312,18 +306,7 @@ class ManualProtocol:
         return ManualState.DONE
 
     async def _mean_pressure(self, seconds: float) -> float:
-        """Mean of the pressure notifications over ``seconds`` (NaN if none arrive)."""
-        stream = self.rig.pressure.pressure
-        start = self.clock.now()
-        seen: list[float] = []
-        last_seq = -1
-        while self.clock.now() - start < seconds:
-            s = stream.latest()
-            if s is not None and s.seq != last_seq and s.t >= start:
-                seen.append(s.value)
-                last_seq = s.seq
-            await self.clock.sleep(0.01)
-        return float(np.mean(seen)) if seen else math.nan
+        return await mean_pressure(self.clock, self.rig.pressure.pressure, seconds)
 
     def _open_trial(self) -> None:
         p_rest = self.p_inverted
@@ -463,6 +446,7 @@ async def run_manual(
     from squeezelab.agents.base import make_agent
     from squeezelab.clock import make_clock
     from squeezelab.rig import build_rig
+    from squeezelab.session import drive
 
     seed = cfg.seed if seed is None else seed
     clock = make_clock(cfg.rig.realtime, cfg.rig.rt_priority)
@@ -474,42 +458,7 @@ async def run_manual(
     rig.start()
     protocol = ManualProtocol(cfg, rig, make_agent("manual", cfg), out, people=people, trials=trials,
                               control=control, seed=seed, on_trial=on_trial)
-    loop = asyncio.get_running_loop()
-    presses = 0
-    task: asyncio.Task | None = None
-
-    def on_sigint() -> None:
-        nonlocal presses
-        presses += 1
-        if presses == 1:
-            control.request_stop("interrupted")
-            if console is not None:
-                console.print("[yellow]Ctrl-C: finishing this trial's file (press again to abort at once)[/]")
-        elif task is not None:
-            task.cancel()
-
-    installed = False
-    with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
-        loop.add_signal_handler(signal.SIGINT, on_sigint)
-        installed = True
     t_start = clock.now()
-    display = None
-    try:
-        if live and console is not None:
-            from squeezelab.display import LiveDisplay
-
-            display = LiveDisplay(protocol, console)
-            display.start()
-        task = clock.spawn(protocol.run(), name="manual-protocol")
-        try:
-            status = await task
-        except asyncio.CancelledError:
-            status = protocol.status
-    finally:
-        if display is not None:
-            display.stop()
-        if installed:
-            loop.remove_signal_handler(signal.SIGINT)
-        await rig.close()
+    status = await drive(protocol, rig, control, console=console, live=live, name="manual-protocol")
     return ManualOutcome(status=status, interrupted=control.stop_requested, sim_seconds=clock.now() - t_start,
                          trace=protocol.trace)

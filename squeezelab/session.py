@@ -59,6 +59,22 @@ async def run_collection(
     rig.start()
     protocol = CollectProtocol(cfg, rig, agent, out, trials=trials, bottles=bottles, control=control,
                                seed=seed, agent_attrs=agent_attrs, p_init_mode=p_init_mode, on_trial=on_trial)
+    t_start = clock.now()
+    status = await drive(protocol, rig, control, console=console, live=live)
+    return RunOutcome(status=status, interrupted=control.stop_requested, sim_seconds=clock.now() - t_start,
+                      overruns=clock.overruns)
+
+
+async def drive(protocol: Any, rig: Any, control: RunControl, *, console: Console | None = None,
+                live: bool = True, name: str = "protocol") -> Any:
+    """Run a protocol (anything with ``run()`` and ``status``) to its end on a started rig.
+
+    Shows the live display, turns the first Ctrl-C into ``control.request_stop``
+    (the protocol finishes the trial's file and releases the squeeze) and the
+    second into an immediate cancel; always closes the rig.  Returns the
+    protocol's status.
+    """
+    clock = rig.clock
     loop = asyncio.get_running_loop()
     presses = 0
     task: asyncio.Task | None = None
@@ -69,7 +85,7 @@ async def run_collection(
         if presses == 1:
             control.request_stop("interrupted")
             if console is not None:
-                console.print("[yellow]Ctrl-C: finishing this trial's file and releasing the squeeze "
+                console.print("[yellow]Ctrl-C: finishing this trial's file and stopping safely "
                               "(press again to abort at once)[/]")
         elif task is not None:
             task.cancel()
@@ -78,7 +94,6 @@ async def run_collection(
     with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
         loop.add_signal_handler(signal.SIGINT, on_sigint)
         installed = True
-    t_start = clock.now()
     display = None
     try:
         if live and console is not None:
@@ -86,16 +101,14 @@ async def run_collection(
 
             display = LiveDisplay(protocol, console)
             display.start()
-        task = clock.spawn(protocol.run(), name="protocol")
+        task = clock.spawn(protocol.run(), name=name)
         try:
-            status = await task
+            return await task
         except asyncio.CancelledError:
-            status = protocol.status
+            return protocol.status
     finally:
         if display is not None:
             display.stop()
         if installed:
             loop.remove_signal_handler(signal.SIGINT)
         await rig.close()
-    return RunOutcome(status=status, interrupted=control.stop_requested, sim_seconds=clock.now() - t_start,
-                      overruns=clock.overruns)

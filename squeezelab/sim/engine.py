@@ -60,6 +60,16 @@ class Randoms:
     def uniform(self, lo: float = 0.0, hi: float = 1.0) -> float:
         return lo + (hi - lo) * self.random()
 
+    def choice(self, weights: tuple[float, ...]) -> int:
+        """An index drawn with probability proportional to ``weights``."""
+        total = sum(weights)
+        x = self.uniform(0.0, total)
+        for i, w in enumerate(weights):
+            if x < w:
+                return i
+            x -= w
+        return len(weights) - 1
+
 
 class EventSource(Protocol):
     def first_event(self, t: float) -> float | None: ...

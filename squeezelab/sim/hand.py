@@ -47,6 +47,7 @@ import numpy as np
 
 from squeezelab.assistant import SimAssistant
 from squeezelab.config import HandModelCfg
+from squeezelab.sim.engine import Randoms
 
 STRATEGIES = ("steady", "pulse", "ramp", "over")
 GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
@@ -63,35 +64,6 @@ def _lerp(pair: tuple[float, float], skill: float) -> float:
     """``pair = (best, worst)``: the value for a person of ``skill`` (1 best, 0 worst)."""
     best, worst = pair
     return worst + (best - worst) * skill
-
-
-class _Draws:
-    """Scalar draws in blocks from one generator."""
-
-    def __init__(self, gen: np.random.Generator, block: int = 512) -> None:
-        self.gen = gen
-        self.block = block
-        self._n: list[float] = []
-        self._u: list[float] = []
-
-    def normal(self) -> float:
-        if not self._n:
-            self._n = self.gen.standard_normal(self.block).tolist()
-        return self._n.pop()
-
-    def uniform(self, lo: float = 0.0, hi: float = 1.0) -> float:
-        if not self._u:
-            self._u = self.gen.random(self.block).tolist()
-        return lo + (hi - lo) * self._u.pop()
-
-    def choice(self, weights: tuple[float, ...]) -> int:
-        total = sum(weights)
-        x = self.uniform(0.0, total)
-        for i, w in enumerate(weights):
-            if x < w:
-                return i
-            x -= w
-        return len(weights) - 1
 
 
 @dataclass(frozen=True)
@@ -127,7 +99,7 @@ class HandModel:
         self._base = int(rng.integers(0, 2**31 - 1))
         self._skill0 = float(rng.random())
         self.person: Person | None = None
-        self.rng = _Draws(np.random.default_rng(0))
+        self.rng = Randoms(np.random.default_rng(0), block=512)
         self.state = RELAXED
         self.strategy = ""
         self.strategies: list[str] = []      # per trial, in order (for reports and tests)
@@ -153,7 +125,7 @@ class HandModel:
         """The next person takes the bottle: draw their skills from their own generator."""
         c = self.c
         gen = np.random.default_rng(np.random.SeedSequence([self._base, index]))
-        self.rng = _Draws(gen)
+        self.rng = Randoms(gen, block=512)
         u = self.rng.uniform
         spread = (self._skill0 + index * GOLDEN) % 1.0
         skill = min(1.0, max(0.0, spread + c.skill_jitter * u(-1.0, 1.0)))

@@ -44,6 +44,7 @@ from typing import Callable
 import numpy as np
 
 from squeezelab.config import OperatorModelCfg
+from squeezelab.sim.engine import Randoms
 
 IDLE = "idle"           # bottle not inverted: finger off the trigger
 WAITING = "waiting"     # inverted, the trial has not started yet
@@ -51,26 +52,6 @@ SEARCH = "search"       # from zero flow: squeezing until a stream shows
 HIGH_UP = "high up"     # from high flow: squeezing quickly to a strong stream
 HIGH_HOLD = "high hold" # ... holding it a moment
 REGULATE = "regulate"   # intermittent corrections
-
-
-class _Draws:
-    """Scalar draws in blocks from one generator (one numpy call per draw is slow)."""
-
-    def __init__(self, gen: np.random.Generator, block: int = 1024) -> None:
-        self.gen = gen
-        self.block = block
-        self._n: list[float] = []
-        self._u: list[float] = []
-
-    def normal(self) -> float:
-        if not self._n:
-            self._n = self.gen.standard_normal(self.block).tolist()
-        return self._n.pop()
-
-    def uniform(self, lo: float = 0.0, hi: float = 1.0) -> float:
-        if not self._u:
-            self._u = self.gen.random(self.block).tolist()
-        return lo + (hi - lo) * self._u.pop()
 
 
 class OperatorModel:
@@ -84,7 +65,7 @@ class OperatorModel:
     def __init__(self, cfg: OperatorModelCfg, rng: np.random.Generator,
                  flow: Callable[[], float], inverted: Callable[[], bool]) -> None:
         self.c = cfg
-        self.rng = _Draws(rng)
+        self.rng = Randoms(rng, block=1024)
         self._flow = flow
         self._inverted = inverted
         self.state = IDLE
