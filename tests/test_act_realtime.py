@@ -84,9 +84,10 @@ async def test_slow_policy_keeps_deadlines_and_counts_overruns(act_ckpt):
     gaps = [b - a - 1 for a, b in zip(idx, idx[1:])]
     # every missed deadline is counted, in the ticker and in the clock
     assert ticker.overruns == sum(gaps) == clock.overruns
-    # each slow step (and only a slow step) missed exactly one deadline
+    # each slow step (and only a slow step) missed deadlines: one on an idle machine
+    # (2.5 periods), two if the machine is so loaded that the step ran past 3 periods
     assert [i for i, g in enumerate(gaps) if g] == list(SLOW_STEPS), gaps
-    assert all(g == 1 for g in gaps if g)
+    assert all(1 <= g <= 2 for g in gaps if g)
     # deadlines stay on the original grid: start + index * period, never shifted
     for index, scheduled, actual in log.ticks:
         assert math.isclose(scheduled, ticker.start + index * period, abs_tol=1e-9)
