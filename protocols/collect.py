@@ -32,7 +32,6 @@ carries on with the next trial.
 
 from __future__ import annotations
 
-import asyncio
 import enum
 import json
 import logging
@@ -53,7 +52,7 @@ from squeezelab.episodes import (
 )
 from squeezelab.loop import ControlLoop, Recorder, RunControl
 from squeezelab.metrics import DISCARD_S, scale_fit, sigma
-from squeezelab.protocols.common import bottle_is_empty, mean_pressure
+from squeezelab.protocols.common import bottle_is_empty, close_writer, mean_pressure
 from squeezelab.rig import Rig
 from squeezelab.safety import SafeGripper
 
@@ -378,14 +377,8 @@ class CollectProtocol:
         assert self.recorder is not None
         self.recorder.flush_streams()
         complete = reason in ("scale", "w_min", "timeout")
-        writer.finish(reason, complete, t_origin=self.t_origin, fault=detail,
-                      overruns=self.ticker.overruns if self.ticker else 0)
-        try:
-            path = await asyncio.to_thread(writer.wait)
-        except Exception as e:  # noqa: BLE001 - keep the run going, report the loss
-            log.error("%s", e)
-            self.status.message = str(e)
-            path = None
+        path = await close_writer(writer, self.status, reason, complete, self.t_origin, fault=detail,
+                                  overruns=self.ticker.overruns if self.ticker else 0)
         result = self._summarise(path, reason, complete, detail)
         self.status.results.append(result)
         self.status.trials_done += 1

@@ -40,7 +40,6 @@ the sensor is fresh again the person is asked to start over from upright.
 
 from __future__ import annotations
 
-import asyncio
 import enum
 import logging
 import math
@@ -58,7 +57,7 @@ from squeezelab.episodes import (
 from squeezelab.loop import LiveStats, RunControl
 from squeezelab.metrics import DISCARD_S, sigma
 from squeezelab.protocols.collect import RunStatus, TrialResult
-from squeezelab.protocols.common import bottle_is_empty, mean_pressure
+from squeezelab.protocols.common import bottle_is_empty, close_writer, mean_pressure
 from squeezelab.rig import Rig
 
 log = logging.getLogger(__name__)
@@ -355,14 +354,8 @@ class ManualProtocol:
             return
         complete = reason == "timeout"
         rate = self.rows / self.m.trial_s if complete else math.nan
-        writer.finish(reason, complete, t_origin=self.t_origin, fault=detail,
-                      **({"rate_hz": rate} if math.isfinite(rate) else {}))
-        try:
-            path = await asyncio.to_thread(writer.wait)
-        except Exception as e:  # noqa: BLE001 - keep the run going, report the loss
-            log.error("%s", e)
-            self.status.message = str(e)
-            path = None
+        path = await close_writer(writer, self.status, reason, complete, self.t_origin, fault=detail,
+                                  **({"rate_hz": rate} if math.isfinite(rate) else {}))
         result = self._summarise(path, reason, complete, detail)
         self.status.results.append(result)
         self.status.trials_done += 1
@@ -444,18 +437,11 @@ async def run_manual(
     """Run the manual protocol on a rig of just the pressure sensor.  ``setup(rig)``
     may plug extra behaviour into the rig before it starts (the simulated people)."""
     from squeezelab.agents.base import make_agent
-    from squeezelab.clock import make_clock
-    from squeezelab.rig import build_rig
-    from squeezelab.session import drive
+    from squeezelab.session import drive, start_rig
 
     seed = cfg.seed if seed is None else seed
-    clock = make_clock(cfg.rig.realtime, cfg.rig.rt_priority)
-    rig = build_rig(cfg, clock, seed, kinds=MANUAL_KINDS)
-    control = RunControl()
-    await rig.connect()
-    if setup is not None:
-        setup(rig)
-    rig.start()
+    rig, control = await start_rig(cfg, seed, setup, kinds=MANUAL_KINDS)
+    clock = rig.clock
     protocol = ManualProtocol(cfg, rig, make_agent("manual", cfg), out, people=people, trials=trials,
                               control=control, seed=seed, on_trial=on_trial)
     t_start = clock.now()

@@ -55,7 +55,7 @@ class LiveDisplay:
         parts = [head, t]
         if st.message:
             parts.append(Text(st.message, style="dim"))
-        return Panel(Group(*parts), expand=False)
+        return Panel(Group(*parts), expand=False, width=68)
 
 
 def summary_table(results: Iterable, title: str = "trials") -> Table:

@@ -50,19 +50,27 @@ async def run_collection(
     """Run the collection protocol with ``agent``.  ``setup(rig)`` may plug extra
     behaviour into the rig before it starts (e.g. a simulated operator)."""
     seed = cfg.seed if seed is None else seed
-    clock = make_clock(cfg.rig.realtime, cfg.rig.rt_priority)
-    rig = build_rig(cfg, clock, seed, trigger=needs_trigger)
-    control = RunControl()
-    await rig.connect()
-    if setup is not None:
-        setup(rig)
-    rig.start()
+    rig, control = await start_rig(cfg, seed, setup, trigger=needs_trigger)
+    clock = rig.clock
     protocol = CollectProtocol(cfg, rig, agent, out, trials=trials, bottles=bottles, control=control,
                                seed=seed, agent_attrs=agent_attrs, p_init_mode=p_init_mode, on_trial=on_trial)
     t_start = clock.now()
     status = await drive(protocol, rig, control, console=console, live=live)
     return RunOutcome(status=status, interrupted=control.stop_requested, sim_seconds=clock.now() - t_start,
                       overruns=clock.overruns)
+
+
+async def start_rig(cfg: Config, seed: int, setup: Callable[[Any], None] | None = None,
+                    **build: Any) -> tuple[Any, RunControl]:
+    """Build the rig on the config's clock, connect it, let ``setup(rig)`` plug in
+    what it needs (a simulated operator or hand), start its tasks."""
+    clock = make_clock(cfg.rig.realtime, cfg.rig.rt_priority)
+    rig = build_rig(cfg, clock, seed, **build)
+    await rig.connect()
+    if setup is not None:
+        setup(rig)
+    rig.start()
+    return rig, RunControl()
 
 
 async def drive(protocol: Any, rig: Any, control: RunControl, *, console: Console | None = None,

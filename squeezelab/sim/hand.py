@@ -39,7 +39,6 @@ so a person squeezes the same whatever happened to the people before them.
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -48,6 +47,7 @@ import numpy as np
 from squeezelab.assistant import SimAssistant
 from squeezelab.config import HandModelCfg
 from squeezelab.sim.engine import Randoms
+from squeezelab.sim.perception import SeenFlow
 
 STRATEGIES = ("steady", "pulse", "ramp", "over")
 GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
@@ -118,7 +118,7 @@ class HandModel:
         self._pulse_hz = 0.0
         self._pulse_ml = 0.0
         self._over_bias = 1.0
-        self._seen: deque[tuple[float, float]] = deque(maxlen=256)
+        self._seen = SeenFlow()
 
     # ------------------------------------------------------------------ people and trials
     def new_person(self, index: int) -> Person:
@@ -173,17 +173,9 @@ class HandModel:
         self.rate = 0.0
 
     # ------------------------------------------------------------------ perception and decisions
-    def _seen_at(self, when: float) -> float:
-        seen = 0.0
-        for ts, q in reversed(self._seen):
-            seen = q
-            if ts <= when:
-                break
-        return seen
-
     def _judge(self, t: float) -> float:
         assert self.person is not None
-        return self._seen_at(t - self.person.delay_s) * math.exp(self.person.judge_sd * self.rng.normal())
+        return self._seen.at(t - self.person.delay_s) * math.exp(self.person.judge_sd * self.rng.normal())
 
     def _fatigue_bottle(self) -> float:
         return 1.0 + self.c.fatigue_bottle * max(0, self.trial_in_bottle - 1)
@@ -224,7 +216,7 @@ class HandModel:
         dt = 0.0 if self._t_last is None else max(0.0, t - self._t_last)
         self._t_last = t
         world = self.world
-        self._seen.append((t, world.stream_flow_g_s()))
+        self._seen.record(t, world.stream_flow_g_s())
         pp = self.person
         if pp is None:
             return
@@ -233,11 +225,11 @@ class HandModel:
         if self.state == SEARCH:
             # Squeezing until the stream comes is watched all along, not in intermittent looks.
             self.intent += c.search_ml_s * dt
-            if self._seen_at(t - pp.delay_s) * self._over_bias >= c.break_flow_g_s:
+            if self._seen.at(t - pp.delay_s) * self._over_bias >= c.break_flow_g_s:
                 self._begin_regulating(t)
         elif self.state == OVER_UP:
             self.intent += pp.max_speed_ml_s * dt
-            if self._seen_at(t - pp.delay_s) * self._over_bias >= c.over_factor * self.target:
+            if self._seen.at(t - pp.delay_s) * self._over_bias >= c.over_factor * self.target:
                 self.state = OVER_HOLD
                 self._hold_until = t + c.over_hold_s
         elif self.state == OVER_HOLD and t >= self._hold_until:

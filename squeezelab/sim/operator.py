@@ -38,13 +38,13 @@ operator, trial after trial.
 from __future__ import annotations
 
 import math
-from collections import deque
 from typing import Callable
 
 import numpy as np
 
 from squeezelab.config import OperatorModelCfg
 from squeezelab.sim.engine import Randoms
+from squeezelab.sim.perception import SeenFlow
 
 IDLE = "idle"           # bottle not inverted: finger off the trigger
 WAITING = "waiting"     # inverted, the trial has not started yet
@@ -89,7 +89,7 @@ class OperatorModel:
         self._next_look = math.inf
         self._hold_until = math.inf
         self._high_bias = 1.0
-        self._seen: deque[tuple[float, float]] = deque(maxlen=256)
+        self._seen = SeenFlow()
         self.value = 0.0
         self.last_judged = math.nan
 
@@ -99,20 +99,11 @@ class OperatorModel:
         return cls(cfg, rng, flow=world.stream_flow_g_s, inverted=lambda: world.orient >= 0.999)
 
     # ------------------------------------------------------------------ perception
-    def _seen_at(self, when: float) -> float:
-        """The true flow at time ``when`` (the latest sample at or before it)."""
-        seen = 0.0
-        for ts, q in reversed(self._seen):
-            seen = q
-            if ts <= when:
-                break
-        return seen
-
     def _judge(self, t: float) -> float:
         """The flow as the operator judges it now: seen a delay ago, with multiplicative noise."""
         c = self.c
         delay = max(0.0, c.delay_s + c.delay_jitter_s * self.rng.normal())
-        judged = self._seen_at(t - delay) * math.exp(c.judge_sd * self.rng.normal())
+        judged = self._seen.at(t - delay) * math.exp(c.judge_sd * self.rng.normal())
         self.last_judged = judged
         return judged
 
@@ -156,7 +147,7 @@ class OperatorModel:
         c = self.c
         dt = 0.0 if self._t_last is None else max(0.0, t - self._t_last)
         self._t_last = t
-        self._seen.append((t, self._flow()))
+        self._seen.record(t, self._flow())
         inverted = self._inverted()
 
         # What the operator does (the intended finger position).
@@ -180,7 +171,7 @@ class OperatorModel:
             # A fast squeeze is watched all along (not in intermittent looks): stop once the
             # stream, as seen a perception delay ago, looks strong enough.
             self.aim += c.high_rate_per_s * dt
-            if self._seen_at(t - c.delay_s) * self._high_bias >= c.high_factor * self.target:
+            if self._seen.at(t - c.delay_s) * self._high_bias >= c.high_factor * self.target:
                 self.state = HIGH_HOLD
                 self._hold_until = t + c.high_hold_s
         elif self.state == HIGH_HOLD:
