@@ -58,13 +58,14 @@ def test_checkpoint_holds_what_eval_and_scoring_need(act_ckpt, act_data):
 
 
 def test_round_trip_gives_the_same_actions(act_ckpt, tmp_path):
-    a1 = ACTAgent.from_checkpoint(act_ckpt, fold_bn=False)
+    # fp32 on every machine: with native bf16, precision "auto" would round both to bf16 differently
+    a1 = ACTAgent.from_checkpoint(act_ckpt, fold_bn=False, precision="fp32")
     # save the loaded weights again, load them in a new agent (batch norms folded this time)
     ck = load_checkpoint(act_ckpt)
     path = tmp_path / "copy.pt"
     cid = save_checkpoint(path, ck.weights, ck.meta)
     assert cid == ck.checkpoint_id
-    a2 = ACTAgent.from_checkpoint(path)
+    a2 = ACTAgent.from_checkpoint(path, precision="fp32")
     for seed in range(3):
         o = obs(seed)
         c1, c2 = a1.predict_chunk(o.image, o.state), a2.predict_chunk(o.image, o.state)
