@@ -165,3 +165,21 @@ def test_hints_for_raw_errors() -> None:
     assert "unreachable" in hint_for(OSError(113, "No route to host"))
     assert "refuses" in hint_for(ConnectionRefusedError(111, "refused"))
     assert hint_for(MissingExtra("ur3", "rtde_control", "ur")) == "pip install 'squeezelab[ur]'"
+
+
+def test_hints_and_cells_print_brackets_as_they_are() -> None:
+    """A hint such as pip install 'squeezelab[ur]' is text, not rich markup: the extra's name must show."""
+    from rich.console import Console
+
+    from squeezelab.cli.devices import Row, hints, table
+
+    rows = [Row(DeviceStatus(kind="arm", driver="ur3", where="[::1]:30004", detail="no module [rtde_control]",
+                             hint="pip install 'squeezelab[ur]'"), "error")]
+    con = Console(record=True, width=200)
+    for line in hints(rows, verbose=True):
+        con.print(line)
+    con.print(table(rows, "rig"))
+    out = con.export_text()
+    assert "pip install 'squeezelab[ur]'" in out
+    assert "no module [rtde_control]" in out
+    assert "[::1]:30004" in out

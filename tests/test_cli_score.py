@@ -255,7 +255,8 @@ def test_without_matplotlib_score_still_prints_and_says_how(tmp_path: Path, caps
         monkeypatch.setitem(sys.modules, name, None)   # any import of these now fails
     ds = _dataset(tmp_path / "ds", [10.0, 20.0])
     png = tmp_path / "h.png"
-    assert main(["score", str(ds), "--plot", str(png)]) == 0
+    # the table is still printed, but the figure asked for is missing: exit 1, with the hint
+    assert main(["score", str(ds), "--plot", str(png)]) == 1
     captured = capsys.readouterr()
     assert "Groups" in captured.out and "15.0 ± 7.1" in captured.out
     hint = [ln for ln in captured.err.splitlines() if "pip install 'squeezelab[plot]'" in ln]

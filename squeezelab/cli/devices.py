@@ -63,6 +63,7 @@ from pathlib import Path
 from typing import Any, Awaitable, Callable, Optional
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from squeezelab.cli import app, console
@@ -279,7 +280,8 @@ def table(rows: list[Row], title: str) -> Table:
         s = r.status
         style = _STYLE.get(r.state, "red")
         age = _seconds(s.age_s) if s.latency_s is None else f"{_seconds(s.age_s)} (latency {_seconds(s.latency_s)})"
-        t.add_row(s.kind, s.driver, s.where or "-", f"[{style}]{r.state}[/]",
+        # device text is not markup: "pip install 'squeezelab[ur]'" or an IPv6 "[::1]" must print as is
+        t.add_row(escape(s.kind), escape(s.driver), escape(s.where or "-"), f"[{style}]{r.state}[/]",
                   f"{s.rate_hz:.1f} Hz" if s.rate_hz else "-", age, str(s.dropped) if s.dropped else "-")
     return t
 
@@ -291,9 +293,9 @@ def hints(rows: list[Row], verbose: bool = False) -> list[str]:
         if r.ok:
             continue
         s = r.status
-        line = f"[bold]{s.kind}[/]: {s.hint or s.detail or r.state}"
+        line = f"[bold]{escape(s.kind)}[/]: {escape(s.hint or s.detail or r.state)}"
         if verbose and s.hint and s.detail:
-            line += f"\n    [dim]{s.detail}[/]"
+            line += f"\n    [dim]{escape(s.detail)}[/]"
         out.append(line)
     return out
 

@@ -5,7 +5,7 @@ scale), prints per-trial scores, per-group summaries, pairwise comparisons and
 the beats-best shares as tables (or, with ``--json``, the same content as JSON
 on stdout and nothing else there), and optionally draws the paper's histograms.
 Bad files are listed with their path and reason and left out; the command fails
-(exit 1) only when nothing at all could be scored.  ``plot`` draws one trial.
+(exit 1) only when nothing at all could be scored or a requested plot was not drawn.  ``plot`` draws one trial.
 The computations live in :mod:`squeezelab.scoring`, the figures in
 :mod:`squeezelab.plots`; docs/scoring.md explains every number.
 """
@@ -158,7 +158,9 @@ def score(
         try:
             out = score_histograms(report, plot)
         except PlotsUnavailable as e:
-            err_console.print(f"[yellow]--plot skipped:[/] {escape(str(e))}", highlight=False)
+            # the table is printed; the figure that was asked for is not there: say so in the exit code
+            err_console.print(f"[red]--plot not drawn:[/] {escape(str(e))}", highlight=False)
+            raise typer.Exit(1)
         except OSError as e:
             err_console.print(f"[red]--plot failed:[/] cannot write {escape(str(plot))}: {escape(str(e))}", highlight=False)
             raise typer.Exit(1)
