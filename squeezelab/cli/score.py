@@ -5,7 +5,8 @@ scale), prints per-trial scores, per-group summaries, pairwise comparisons and
 the beats-best shares as tables (or, with ``--json``, the same content as JSON
 on stdout and nothing else there), and optionally draws the paper's histograms.
 Bad files are listed with their path and reason and left out; the command fails
-(exit 1) only when nothing at all could be scored or a requested plot was not drawn.  ``plot`` draws one trial.
+(exit 1) only when nothing at all could be scored or a requested plot was not
+drawn.  ``plot`` draws one trial.
 The computations live in :mod:`squeezelab.scoring`, the figures in
 :mod:`squeezelab.plots`; docs/scoring.md explains every number.
 """
