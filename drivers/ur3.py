@@ -53,8 +53,6 @@ from squeezelab.devices import Arm, DeviceError, DeviceStatus, MissingExtra
 
 log = logging.getLogger(__name__)
 
-POSE_NAMES = ("holder", "grasp", "above_scale", "inverted", "upright")
-
 _HINTS = {
     "unreachable": "is the robot on and reachable (ping it)? RTDE needs TCP ports 30004, 30003 and 29999",
     "remote": "switch the teach pendant to Remote Control",
@@ -82,6 +80,9 @@ class UR3Arm(Arm):
 
     def __init__(self, cfg: UR3Cfg, clock: Clock) -> None:
         super().__init__(clock)
+        if not cfg.host:
+            raise DeviceError("rig.arm.host is not set: the UR3's IP address is needed to connect",
+                              "fill in rig.arm.host in the rig config")
         self.cfg = cfg
         self._proc: Any = None
         self._conn: Any = None
@@ -426,9 +427,12 @@ async def probe(cfg: Config, clock: Clock, timeout: float) -> DeviceStatus:
     gives the controller version; the connect time is the latency.
     """
     c = cfg.rig.arm
-    st = DeviceStatus(kind="arm", driver="ur3", where=getattr(c, "host", ""))
+    st = DeviceStatus(kind="arm", driver="ur3", where=getattr(c, "host", None) or "")
     if not isinstance(c, UR3Cfg):
         st.hint = f"rig.arm is driver {c.driver!r}, not 'ur3'"
+        return st
+    if not c.host:
+        st.hint = f"rig.arm.host is not set in {cfg.source}: fill in the UR3's IP address"
         return st
     missing = _sdk_missing()
 

@@ -21,9 +21,9 @@ import math
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, Literal, Union
+from typing import Annotated, Any, ClassVar, Iterable, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
 
 
 class ConfigError(ValueError):
@@ -32,6 +32,14 @@ class ConfigError(ValueError):
 
 class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+
+    #: Settings a real device cannot be reached without.  They default to None ("not set"):
+    #: a shipped config never names an address that might belong to somebody else's machine.
+    REQUIRED: ClassVar[tuple[str, ...]] = ()
+
+    def unset(self) -> list[str]:
+        """The names in :attr:`REQUIRED` that this section leaves unset."""
+        return [k for k in self.REQUIRED if getattr(self, k) in (None, "")]
 
 
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -210,7 +218,8 @@ class UR3Cfg(Strict):
     """UR3 over ur-rtde, run in a child process."""
 
     driver: Literal["ur3"] = "ur3"
-    host: str = "192.168.1.10"
+    REQUIRED: ClassVar[tuple[str, ...]] = ("host",)
+    host: str | None = Field(None, description="the UR3's IP address (required; no default on purpose)")
     speed: PositiveFloat = Field(0.25, description="moveL tool speed, m/s")
     acceleration: PositiveFloat = Field(1.2, description="moveL tool acceleration, m/s^2")
     joint_speed: PositiveFloat = Field(1.05, description="moveJ speed of the leading joint, rad/s")
@@ -312,6 +321,13 @@ class RigConfig(Strict):
 
     def drivers(self) -> dict[str, str]:
         return {k: getattr(self, k).driver for k in self.DEVICE_FIELDS}
+
+    def unset_settings(self, kinds: "Iterable[str] | None" = None) -> list[str]:
+        """Dotted names (``rig.arm.host``) of required settings left unset, for ``kinds`` (default: all)."""
+        out = []
+        for k in (self.DEVICE_FIELDS if kinds is None else kinds):
+            out += [f"rig.{k}.{name}" for name in getattr(self, k).unset()]
+        return out
 
     @property
     def all_sim(self) -> bool:
@@ -676,8 +692,14 @@ class ACTConfig(Strict):
     # inference
     temporal_ensemble_coeff: float | None = Field(
         None, description="None: first action of each chunk (the paper); else exp(-coeff*i) ensembling")
-    threads: int | None = Field(None, ge=1, description="torch threads for inference; None: all cores")
+    threads: int | None = Field(None, ge=1, description="inference threads (torch or OpenVINO); None: all cores")
     compile: bool = Field(False, description="torch.compile the inference model (falls back if it fails)")
+    runtime: Literal["auto", "torch", "openvino"] = Field(
+        "auto", description="auto: OpenVINO on a CPU when the [openvino] extra is installed, else torch; "
+                            "CUDA always runs torch")
+    inference_precision: Literal["auto", "fp32", "bf16", "int8"] = Field(
+        "auto", description="auto: int8 on OpenVINO (checked against fp32 on held-out frames, bf16/fp32 if it "
+                            "misses), `precision`'s rule on torch; int8 needs OpenVINO")
 
     @model_validator(mode="after")
     def _shapes(self) -> "ACTConfig":
@@ -745,6 +767,27 @@ class Config(Strict):
     safety: SafetyCfg = SafetyCfg()
     agents: AgentsCfg = AgentsCfg()
     episodes: EpisodesCfg = EpisodesCfg()
+    #: where the config came from (the TOML file), for messages; not part of the saved config
+    _source: str = PrivateAttr("the defaults")
+
+    @property
+    def source(self) -> str:
+        return self._source
+
+    def __eq__(self, other: object) -> bool:
+        # Two configs are equal when their settings are; where they were read from is not a setting.
+        return isinstance(other, Config) and self.model_dump() == other.model_dump()
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def require_settings(self, kinds: Iterable[str] | None = None) -> None:
+        """Raise :class:`ConfigError` naming the first required setting of ``kinds`` that is unset.
+
+        Called before anything connects: an unset host is a message, never a connection."""
+        missing = self.rig.unset_settings(kinds)
+        if missing:
+            more = f" (and {', '.join(missing[1:])})" if len(missing) > 1 else ""
+            raise ConfigError(f"{missing[0]} is not set in {self.source}{more}: fill it in before using this rig")
 
     def to_json(self) -> str:
         return self.model_dump_json()
@@ -892,6 +935,7 @@ def load_config(
         cfg.rig.realtime  # noqa: B018 - validates the clock choice
     except ConfigError as e:
         raise ConfigError(f"{source}: {e}") from None
+    cfg._source = source
     return cfg
 
 

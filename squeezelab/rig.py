@@ -158,6 +158,8 @@ def build_rig(cfg: Config, clock: Clock, seed: int | None = None, *, trigger: bo
         if "pressure" not in wanted:
             raise DeviceError("every rig needs the pressure sensor (the instrumented bottle)")
         required = tuple(k for k in KINDS if k in wanted)
+    # An unset address is a message here, never a connection attempt.
+    cfg.require_settings(k for k in KINDS if k in wanted and drivers[k] not in ("sim", "none"))
     engine = None
     if any(drivers[k] == "sim" for k in wanted):
         from squeezelab.sim.engine import SimEngine

@@ -58,6 +58,23 @@ def test_paper_rig_table_as_shipped() -> None:
         assert f"{kind}:" in out                        # one hint line per device that is not ready
 
 
+def test_unset_host_is_reported_not_contacted(tmp_path: Path) -> None:
+    """The shipped paper rig leaves rig.arm.host unset: devices says so and probes nothing there;
+    collect refuses in one line (exit 2) before anything connects."""
+    cfg = load_config(PAPER)
+    assert cfg.rig.arm.host is None and cfg.rig.unset_settings() == ["rig.arm.host"]
+    proc, _ = run_cli("--config", str(PAPER), "--json", "--timeout", "1")
+    by = {r["kind"]: r for r in json.loads(proc.stdout)}
+    assert by["arm"]["state"] == "not set" and not by["arm"]["ok"]
+    assert by["arm"]["hint"] == f"rig.arm.host is not set in {PAPER}: fill it in"
+    proc = subprocess.run([sys.executable, "-m", "squeezelab", "collect", "--config", str(PAPER), "--trials", "1",
+                           "--out", str(tmp_path / "out"), "--quiet"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert f"rig.arm.host is not set in {PAPER}" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").glob("episode_*"))
+
+
 def test_simulated_rig_is_all_ready() -> None:
     proc, elapsed = run_cli("--json")
     assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -104,7 +121,7 @@ def install(monkeypatch: pytest.MonkeyPatch, name: str, **attrs) -> str:
 
 
 async def test_probe_contract_edge_cases(monkeypatch: pytest.MonkeyPatch) -> None:
-    cfg = load_config(PAPER)
+    cfg = load_config(PAPER, sets=["rig.arm.host=127.0.0.1"])
     clock = RealtimeClock()
 
     async def hangs(cfg, clock, timeout):
@@ -145,7 +162,7 @@ async def test_probe_contract_edge_cases(monkeypatch: pytest.MonkeyPatch) -> Non
     # A module that does not exist yet, and one whose SDK is missing.
     monkeypatch.setitem(rig_module.DRIVERS, ("arm", "ur3"), ("squeezelab.drivers.not_written_yet:make", "ur"))
     row = await probe_real("arm", cfg, clock, timeout=0.3)
-    assert row.state == "not implemented" and row.status.where == "192.168.1.10"
+    assert row.state == "not implemented" and row.status.where == "127.0.0.1"
 
     class Finder:
         def find_spec(self, fullname, path=None, target=None):

@@ -20,7 +20,9 @@ from __future__ import annotations
 import asyncio
 import errno
 import os
+import random
 import signal
+import socket
 import time
 from typing import Iterator
 
@@ -224,14 +226,53 @@ async def test_probe(fake: FakeURController) -> None:
     assert st.detail == "controller 3.15.7.106331 (CB3)" and st.rate_hz == 125.0
     st = await ur3.probe(config_with(arm_cfg("127.3.2.1")), clock(), timeout=3.0)
     assert not st.connected and "refuses port 30004" in st.hint
-    t0 = time.monotonic()
-    st = await ur3.probe(config_with(arm_cfg("10.255.255.1")), clock(), timeout=1.0)   # blackhole or unreachable
-    assert time.monotonic() - t0 < 1.5
-    assert not st.connected and st.hint
+
+
+def _loopback_listener(backlog: int) -> socket.socket:
+    """A listening socket on port 30004 of a random loopback address (never off the machine)."""
+    for _ in range(20):
+        host = f"127.{random.randint(1, 254)}.{random.randint(0, 254)}.{random.randint(1, 254)}"
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        try:
+            s.bind((host, 30004))
+        except OSError:
+            s.close()
+            continue
+        s.listen(backlog)
+        return s
+    pytest.fail("no free loopback address")
+
+
+async def test_probe_times_out_on_a_silent_host() -> None:
+    """The 'host does not answer' path: a loopback stand-in that accepts and never answers,
+    and one whose accept queue is full so that the connection itself never completes
+    (what a blackholed address does) -- both bounded by the timeout, nothing leaves the machine."""
+    silent = _loopback_listener(8)
+    full = _loopback_listener(0)
+    filler = [socket.create_connection(full.getsockname(), timeout=1.0)]      # fills the queue of 1
+    try:
+        for listener in (silent, full):
+            host = listener.getsockname()[0]
+            t0 = time.monotonic()
+            st = await ur3.probe(config_with(arm_cfg(host)), clock(), timeout=1.0)
+            assert time.monotonic() - t0 < 1.5
+            assert not st.connected and st.hint and f"no answer from {host} within 1.0 s" in st.hint
+    finally:
+        for s in (silent, full, *filler):
+            s.close()
+
+
+async def test_probe_without_a_host_contacts_nothing() -> None:
+    cfg = config_with(UR3Cfg())
+    assert cfg.rig.arm.host is None and cfg.rig.unset_settings() == ["rig.arm.host"]
+    st = await ur3.probe(cfg, clock(), timeout=1.0)
+    assert not st.connected and "rig.arm.host is not set" in st.hint
+    with pytest.raises(DeviceError, match="rig.arm.host is not set"):
+        UR3Arm(UR3Cfg(), clock())
 
 
 def test_registry_builds_the_driver() -> None:
     from squeezelab.rig import _load
 
-    arm = _load("arm", "ur3")(config_with(arm_cfg("192.168.1.10")), clock(), None)
-    assert isinstance(arm, UR3Arm) and arm.where == "192.168.1.10" and not arm.child_alive()
+    arm = _load("arm", "ur3")(config_with(arm_cfg("127.0.0.1")), clock(), None)
+    assert isinstance(arm, UR3Arm) and arm.where == "127.0.0.1" and not arm.child_alive()

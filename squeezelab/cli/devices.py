@@ -86,7 +86,7 @@ class Row:
     """One line of the table: a device's status and what the command made of it."""
 
     status: DeviceStatus
-    state: str          # connected | simulated | not used | absent | no answer | error | not implemented | no probe
+    state: str          # connected | simulated | not used | not set | absent | no answer | error | not implemented | no probe
 
     @property
     def ok(self) -> bool:
@@ -170,6 +170,10 @@ async def probe_real(kind: str, cfg: Config, clock: Clock, timeout: float) -> Ro
     """Probe one real device under the contract above; never raises."""
     section = getattr(cfg.rig, kind)
     driver, where = section.driver, _where(section)
+    unset = cfg.rig.unset_settings([kind])
+    if unset:       # a placeholder is never probed: it could be somebody else's machine
+        return _failed(kind, driver, where, "not set", f"{', '.join(unset)} not set",
+                       f"{' and '.join(unset)} {'is' if len(unset) == 1 else 'are'} not set in {cfg.source}: fill it in")
     probe = _load_probe(kind, driver, where)
     if isinstance(probe, Row):
         return probe
@@ -259,7 +263,7 @@ async def probe_rig(cfg: Config, timeout: float = PROBE_TIMEOUT_S) -> list[Row]:
 # ---------------------------------------------------------------------------
 
 _STYLE = {"connected": "green", "simulated": "cyan", "not used": "dim", "not implemented": "yellow",
-          "no probe": "yellow"}
+          "no probe": "yellow", "not set": "yellow"}
 
 
 def _seconds(x: float | None) -> str:

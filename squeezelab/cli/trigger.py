@@ -116,6 +116,7 @@ def calibrate_trigger(
     t = cfg.rig.trigger
     if not isinstance(t, GelloTriggerCfg):
         raise ConfigError(f"{config}: rig.trigger.driver is {t.driver!r}; calibrate-trigger needs the 'gello' trigger")
+    cfg.require_settings(["trigger"])
     text = config.read_text(encoding="utf-8")
     set_trigger_angles(text, t.open_deg, t.closed_deg, str(config))      # fail before asking the operator anything
 
