@@ -1,12 +1,16 @@
-"""The agent interface, and the registry that builds agents from the config."""
+"""The agent interface: what an agent knows of a trial, what it observes, what it is.
+
+The registry that builds agents from the config is :mod:`squeezelab.agents.registry`.
+"""
 
 from __future__ import annotations
 
-import importlib
-from dataclasses import dataclass, field
-from typing import Any, Callable, ClassVar, Protocol, runtime_checkable
+from dataclasses import dataclass
+from typing import ClassVar, Protocol, runtime_checkable
 
 import numpy as np
+
+from squeezelab.episodes import STATE_DIM, TACTILE_SHAPE
 
 
 @dataclass(frozen=True, slots=True)
@@ -28,12 +32,13 @@ class Observation:
     """One control step's view of the rig.
 
     ``pressure`` is privileged: the PI teacher uses it, learned policies never
-    see it.  ``state`` is the policy's 13-vector (opening + 4 x 3 forces).
+    see it.  ``state`` is the policy's :data:`~squeezelab.episodes.STATE_DIM`-vector
+    (13: the opening, then 4 taxels x 3 forces, as ``/observations/qpos``).
     """
 
     t: float                       # s since regulation started
     width: float                   # mm, measured opening
-    tactile: np.ndarray            # (4, 3) N
+    tactile: np.ndarray            # TACTILE_SHAPE (4, 3), N
     pressure: float                # Pa absolute (privileged)
     image: np.ndarray | None = None   # (H, W, 3) uint8
     trigger: float | None = None   # 0..1 (teleop)
@@ -41,9 +46,9 @@ class Observation:
 
     @property
     def state(self) -> np.ndarray:
-        out = np.empty(13, dtype=np.float32)
+        out = np.empty(STATE_DIM, dtype=np.float32)
         out[0] = self.width
-        out[1:] = np.asarray(self.tactile, dtype=np.float32).reshape(12)
+        out[1:] = np.asarray(self.tactile, dtype=np.float32).reshape(TACTILE_SHAPE[0] * TACTILE_SHAPE[1])
         return out
 
 
@@ -52,60 +57,14 @@ class Agent(Protocol):
     name: ClassVar[str]
     #: True when the agent reads the pressure (the teacher), False for what a deployed robot could run.
     privileged: ClassVar[bool]
+    #: The devices whose readings the agent acts on; the control loop checks their health each step
+    #: (beside those the protocol state needs): e.g. ("pressure", "gripper") for the PI teacher.
+    needs: ClassVar[tuple[str, ...]]
+    #: How its trials start: "random" (the protocol squeezes to a random P_init first) or "rest".
+    p_init: str
+    #: Pa above P_rest the agent regulates the pressure to; NaN for an agent without a setpoint.
+    setpoint_offset: float
 
     def reset(self, context: TrialContext) -> None: ...
 
     def act(self, obs: Observation) -> float: ...
-
-
-def _pi(cfg: Any, **kw: Any) -> Agent:
-    from squeezelab.agents.pi import PIAgent
-    return PIAgent.from_config(cfg.agents.pi)
-
-
-def _constant(cfg: Any, speed: float | None = None, **kw: Any) -> Agent:
-    from squeezelab.agents.constant import ConstantSpeedAgent
-    c = cfg.agents.constant
-    return ConstantSpeedAgent(c.speed_mm_s if speed is None else speed)
-
-
-def _teleop(cfg: Any, **kw: Any) -> Agent:
-    from squeezelab.agents.teleop import TeleopAgent
-    return TeleopAgent.from_config(cfg.agents.teleop)
-
-
-def _manual(cfg: Any, **kw: Any) -> Agent:
-    from squeezelab.agents.manual import ManualAgent
-    return ManualAgent()
-
-
-def _act(cfg: Any, checkpoint: Any = None, temporal_ensemble: float | None = None, **kw: Any) -> Agent:
-    """The trained ACT policy; needs ``checkpoint`` (a checkpoint folder or file) and torch."""
-    from squeezelab.config import ConfigError
-
-    if checkpoint is None:
-        raise ConfigError("agent 'act' needs a trained checkpoint: run `squeezelab eval --checkpoint CKPT`")
-    from squeezelab.agents.act.policy import ACTAgent
-
-    a = cfg.agents.act
-    coeff = a.temporal_ensemble_coeff if temporal_ensemble is None else temporal_ensemble
-    return ACTAgent.from_checkpoint(checkpoint, temporal_ensemble_coeff=coeff, precision=a.precision,
-                                    threads=a.threads, compile=a.compile)
-
-
-#: name -> factory(config, **options).  Other issues register here (teleop, manual, act).
-AGENTS: dict[str, Callable[..., Agent]] = {
-    "pi": _pi,
-    "constant": _constant,
-    "act": _act,
-    "teleop": _teleop,
-    "manual": _manual,
-}
-
-
-def make_agent(name: str, cfg: Any, **options: Any) -> Agent:
-    try:
-        factory = AGENTS[name]
-    except KeyError:
-        raise ValueError(f"unknown agent {name!r} (known: {', '.join(sorted(AGENTS))})") from None
-    return factory(cfg, **options)

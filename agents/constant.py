@@ -12,6 +12,9 @@ from squeezelab.agents.base import Observation, TrialContext
 class ConstantSpeedAgent:
     name: ClassVar[str] = "constant"
     privileged: ClassVar[bool] = False
+    needs: ClassVar[tuple[str, ...]] = ("gripper",)
+    p_init: str = "rest"
+    setpoint_offset: float = float("nan")
 
     def __init__(self, speed_mm_s: float) -> None:
         if not math.isfinite(speed_mm_s) or speed_mm_s < 0:

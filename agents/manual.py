@@ -15,6 +15,9 @@ from squeezelab.agents.base import Observation, TrialContext
 
 class ManualAgent:
     name: ClassVar[str] = "manual"
+    needs: ClassVar[tuple[str, ...]] = ("pressure",)
+    p_init: str = "rest"
+    setpoint_offset: float = float("nan")
     #: A person looks at the stream, not at the pressure.
     privileged: ClassVar[bool] = False
 

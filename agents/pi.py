@@ -21,6 +21,8 @@ from squeezelab.agents.base import Observation, TrialContext
 class PIAgent:
     name: ClassVar[str] = "pi"
     privileged: ClassVar[bool] = True
+    needs: ClassVar[tuple[str, ...]] = ("pressure", "gripper")
+    p_init: str = "random"
 
     def __init__(self, kp: float, ki: float, alpha: float, setpoint_offset: float) -> None:
         self.kp = kp
@@ -30,7 +32,6 @@ class PIAgent:
         self.setpoint = math.nan
         self.ts = math.nan
         self.integral = 0.0
-        self.last_error = math.nan
 
     @classmethod
     def from_config(cls, c) -> "PIAgent":
@@ -40,10 +41,8 @@ class PIAgent:
         self.setpoint = context.p_rest + self.setpoint_offset
         self.ts = context.control_period
         self.integral = 0.0
-        self.last_error = math.nan
 
     def act(self, obs: Observation) -> float:
         e = obs.pressure - self.setpoint
         self.integral = self.alpha * self.integral + self.ki * self.ts * e
-        self.last_error = e
         return self.kp * e + self.integral

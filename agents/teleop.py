@@ -27,6 +27,9 @@ from squeezelab.agents.base import Observation, TrialContext
 
 class TeleopAgent:
     name: ClassVar[str] = "teleop"
+    needs: ClassVar[tuple[str, ...]] = ("trigger", "gripper")
+    p_init: str = "rest"
+    setpoint_offset: float = float("nan")
     #: The operator watches the stream, never the pressure.
     privileged: ClassVar[bool] = False
 

@@ -1,19 +1,21 @@
-"""ACT policy step latency on this machine: p50 / p99 of ``ACTAgent.act`` (preprocess + forward + postprocess).
+"""ACT policy step latency and accuracy per runtime and precision: target vs measured.
 
-    .venv/bin/python benchmarks/bench_act_latency.py [--steps 200] [--threads 2] [--checkpoint CKPT]
+    .venv/bin/python benchmarks/bench_act_latency.py --checkpoint CKPT [--checkpoint CKPT2 ...]
+        [--steps 200] [--threads 2] [--runtimes torch,openvino] [--precisions fp32,bf16,int8]
 
-For each camera size (the paper's 340x480 and the simulator's 72x96) and
-precision (fp32, bf16), builds the default-size ACT (random weights unless
-``--checkpoint``: the compute does not depend on the values), warms up, then
-times ``--steps`` control steps on distinct frames.  Also times 340x480
-frames resized to an 85x120 model input (``squeezelab train --image-size
-85x120``), and optionally ``torch.compile`` (``--compile``).
+The whole agent step is timed -- ``ACTAgent.act``: preprocessing, forward pass,
+postprocessing -- after 10 warm-up steps, on the held-out (validation) frames
+of the trials the checkpoint was trained on, cycled for ``--steps`` steps.  For
+every runtime and precision the chunks are compared with torch fp32's on the
+same held-out frames, in units of the action's std (tolerance 0.05).  OpenVINO
+graphs are converted once and cached beside the checkpoint (the first run of a
+checkpoint also times that).  Without ``--checkpoint`` a default-size model
+with random weights is used on random frames (``--sizes``): timings only, the
+accuracy needs trained weights.
 
-Targets at 340x480: p99 <= 20 ms, stretch <= 12 ms.  The bf16 actions are
-compared with fp32's on the same frames; the tolerance is stated in
-action-std units.  Where the CPU has no native bf16 (emulated by oneDNN,
-many times slower), bf16 is timed over ``--emulated-steps`` steps only and
-flagged.  The load average is printed: other processes on a 2-core machine
+Targets (issue 12; 2 threads): 340x480 p50 <= 12 ms and p99 <= 20 ms, 72x96
+p50 <= 3 ms, every precision within 0.05 action std of torch fp32.  The load
+average is printed with every row: other processes on a 2-core machine
 distort every figure.
 """
 
@@ -22,123 +24,153 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 
 import numpy as np
 
-BF16_TOL_STD = 0.05     # bf16 actions must lie within this many action stds of fp32's
+TOL_STD = 0.05
+TARGETS = {(340, 480): {"p50": 12.0, "p99": 20.0}, (72, 96): {"p50": 3.0}}
 
 
-def build_agent(size, model_size, precision, threads, compile_, checkpoint):
-    from squeezelab.agents.act.model import ACT, ModelSpec
+def _load() -> str:
+    return f"{os.getloadavg()[0]:.2f}"
+
+
+def frames_for(agent, n: int, seed: int = 0):
+    """Held-out frames of the checkpoint's own data, else random ones."""
+    from squeezelab.agents.act.ov_runtime import regulation_frames
+    from squeezelab.agents.act.policy import _existing
+
+    meta = agent.meta
+    files = _existing(list(meta.get("val_trials", [])), meta.get("datasets", []))
+    if files:
+        images, states = regulation_frames(files, n, seed=seed)
+        if len(images) and images.shape[1:3] == agent.camera_hw:
+            return images, states, "held-out frames of the training data"
+    rng = np.random.default_rng(seed)
+    images = rng.integers(0, 256, (n, *agent.camera_hw, 3), dtype=np.uint8)
+    states = rng.normal(0, 1, (n, 13)).astype(np.float32)
+    return images, states, "random frames (no trained data)"
+
+
+def make(args, source, runtime: str, precision: str):
     from squeezelab.agents.act.policy import ACTAgent
-    from squeezelab.config import ACTConfig
-    from squeezelab.episodes import QPOS_NAMES
+
+    if isinstance(source, str):
+        return ACTAgent.from_checkpoint(source, runtime=runtime, precision=precision, threads=args.threads)
+    model, meta = source
+    return ACTAgent(model, meta, runtime=runtime, precision=precision, threads=args.threads)
+
+
+def random_source(size):
     import torch
 
-    if checkpoint:
-        from squeezelab.agents.act.checkpoint import load_checkpoint
-        from squeezelab.agents.act.policy import model_from_checkpoint
+    from squeezelab.agents.act.model import ACT, ModelSpec
+    from squeezelab.config import ACTConfig
+    from squeezelab.episodes import QPOS_NAMES
 
-        ck = load_checkpoint(checkpoint)
-        model, meta = model_from_checkpoint(ck), dict(ck.meta)
-    else:
-        torch.manual_seed(0)
-        spec = ModelSpec.from_config(ACTConfig(), len(QPOS_NAMES), 1, model_size)
-        model = ACT(spec)
-        meta = {}
-    meta["observation"] = {"image_height": size[0], "image_width": size[1], "state_names": list(QPOS_NAMES)}
-    if tuple(model.spec.image_size) != tuple(model_size):
-        spec = model.spec.__class__(**{**model.spec.__dict__, "image_size": tuple(model_size)})
-        state = model.state_dict()
-        model = ACT(spec)
-        model.load_state_dict(state)
-    return ACTAgent(model, meta, precision=precision, threads=threads, compile=compile_)
+    torch.manual_seed(0)
+    model = ACT(ModelSpec.from_config(ACTConfig(), len(QPOS_NAMES), 1, size))
+    meta = {"observation": {"image_height": size[0], "image_width": size[1], "state_names": list(QPOS_NAMES)}}
+    return model, meta
 
 
-def frames(size, n, seed=0):
-    rng = np.random.default_rng(seed)
-    base = rng.integers(0, 256, (*size, 3), dtype=np.uint8)
-    out = []
-    for k in range(n):
-        img = np.roll(base, k, axis=1)
-        out.append(img)
-    return out
-
-
-def run(agent, imgs, states, warmup):
+def time_steps(agent, images, states, steps: int, warmup: int) -> np.ndarray:
     from squeezelab.agents.base import Observation
 
     def obs(k):
-        return Observation(t=k / 15, width=float(states[k][0]), tactile=states[k][1:].reshape(4, 3),
-                           pressure=float("nan"), image=imgs[k])
+        i = k % len(images)
+        s = states[i]
+        return Observation(t=k / 15, width=float(s[0]), tactile=s[1:].reshape(4, 3), pressure=float("nan"),
+                           image=images[i])
 
     for k in range(warmup):
-        agent.act(obs(k % len(imgs)))
+        agent.act(obs(k))
     agent.latencies.clear()
-    acts = [agent.act(obs(k)) for k in range(len(imgs))]
-    ms = np.asarray(agent.latencies) * 1e3
-    return ms, np.asarray(acts)
+    for k in range(steps):
+        agent.act(obs(k))
+    return np.asarray(agent.latencies) * 1e3
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", action="append", default=[])
+    ap.add_argument("--sizes", default="340x480,72x96", help="random-weight mode: camera sizes")
     ap.add_argument("--steps", type=int, default=200)
-    ap.add_argument("--emulated-steps", type=int, default=12, help="steps for bf16 without native bf16")
     ap.add_argument("--warmup", type=int, default=10)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--sizes", default="340x480,72x96")
-    ap.add_argument("--precisions", default="fp32,bf16")
-    ap.add_argument("--no-resized", action="store_true", help="skip the 340x480 -> 85x120 row")
-    ap.add_argument("--compile", action="store_true", help="also time torch.compile (fp32)")
-    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--runtimes", default="torch,openvino")
+    ap.add_argument("--precisions", default="fp32,bf16,int8")
+    ap.add_argument("--check-frames", type=int, default=48)
     args = ap.parse_args()
     import torch
 
+    from squeezelab.agents.act import ov_runtime
     from squeezelab.agents.act.runtime import cpu_native_bf16
 
     native = cpu_native_bf16()
-    print(f"torch {torch.__version__}, {torch.backends.cpu.get_cpu_capability()}, native bf16: {native}, "
-          f"threads {args.threads}, load average {os.getloadavg()[0]:.2f} (cores {os.cpu_count()})")
-    rows = []
-    sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",") if s]
-    cases = [(s, s) for s in sizes]
-    if not args.no_resized and (340, 480) in sizes:
-        cases.append(((340, 480), (85, 120)))
-    for size, model_size in cases:
-        ref_actions = None
-        all_imgs = frames(size, args.steps)
-        all_states = np.random.default_rng(1).normal(0, 1, (args.steps, 13)).astype(np.float32)
-        for prec in args.precisions.split(","):
-            n = args.steps if (prec == "fp32" or native) else min(args.steps, args.emulated_steps)
-            agent = build_agent(size, model_size, prec, args.threads, False, args.checkpoint)
-            imgs, states = all_imgs[:n], all_states[:n]
-            warm = args.warmup if n == args.steps else 2
-            ms, acts = run(agent, imgs, states, warm)
-            diff = ""
-            if prec == "fp32":
-                ref_actions = (imgs, states, acts)
-            elif ref_actions is not None:
-                m = len(acts)
-                d = np.abs(acts - ref_actions[2][:m]).max()
-                std = float(agent.model.action_std.abs().max())
-                ok = d <= BF16_TOL_STD * std
-                diff = f"max|bf16-fp32| {d:.2e} ({d / std:.3f} action std; tol {BF16_TOL_STD}: {'ok' if ok else 'FAIL'})"
-            label = f"{size[0]}x{size[1]}" + (f"->{model_size[0]}x{model_size[1]}" if model_size != size else "")
-            flag = "" if (prec == "fp32" or native) else " (emulated bf16)"
-            line = (f"{label:>16} {prec}{flag}: p50 {np.percentile(ms, 50):7.1f} ms  p99 {np.percentile(ms, 99):7.1f} ms"
-                    f"  (n={len(ms)})  {diff}")
-            print(line, flush=True)
-            rows.append((label, prec, np.percentile(ms, 50), np.percentile(ms, 99)))
-        if args.compile:
-            agent = build_agent(size, model_size, "fp32", args.threads, True, args.checkpoint)
-            ms, _ = run(agent, all_imgs, all_states, args.warmup)
-            print(f"{'':>16} fp32 torch.compile={'on' if agent.compiled else 'FAILED, eager'}: "
-                  f"p50 {np.percentile(ms, 50):7.1f} ms  p99 {np.percentile(ms, 99):7.1f} ms  (n={len(ms)})", flush=True)
-    for label, prec, p50, p99 in rows:
-        if label == "340x480" and prec == "fp32":
-            verdict = "meets stretch" if p99 <= 12 else "meets target" if p99 <= 20 else "MISSES the 20 ms target"
-            print(f"340x480 fp32 p99 {p99:.1f} ms: {verdict}")
-    print(f"load average after: {os.getloadavg()[0]:.2f}")
+    ov = f"OpenVINO {__import__('openvino').__version__.split('-')[0]}" if ov_runtime.available() else "no OpenVINO"
+    print(f"torch {torch.__version__} ({torch.backends.cpu.get_cpu_capability()}), {ov}, native bf16: {native}, "
+          f"threads {args.threads}, load average {_load()} (cores {os.cpu_count()})", flush=True)
+    sources = [(c, None) for c in args.checkpoint] or [
+        (random_source(tuple(int(v) for v in s.split("x"))), s) for s in args.sizes.split(",")]
+    verdicts = []
+    for source, _label in sources:
+        ref = make(args, source, "torch", "fp32")
+        size = ref.camera_hw
+        images, states, what = frames_for(ref, args.check_frames)
+        ref_chunks = [ref.predict_chunk(im, s) for im, s in zip(images, states)]
+        std = ref.model.action_std.detach().abs().clamp(min=1e-12).numpy()
+        name = source if isinstance(source, str) else "random weights"
+        print(f"\n{size[0]}x{size[1]} ({name}; model input {ref.spec.image_size[0]}x{ref.spec.image_size[1]}; "
+              f"{len(images)} {what})", flush=True)
+        del ref
+        for runtime in args.runtimes.split(","):
+            if runtime == "openvino" and not ov_runtime.available():
+                print(f"  openvino: {ov_runtime.HINT}")
+                continue
+            for prec in args.precisions.split(","):
+                if runtime == "torch" and prec == "int8":
+                    continue
+                if prec == "bf16" and not native:
+                    print(f"  {runtime} bf16: skipped (no native bf16 on this CPU: emulated, slower than fp32)")
+                    continue
+                t0 = time.perf_counter()
+                try:
+                    agent = make(args, source, runtime, prec)
+                except Exception as e:  # noqa: BLE001 - one row per failure
+                    print(f"  {runtime} {prec}: could not start ({type(e).__name__}: {str(e)[:160]})")
+                    continue
+                t_start = time.perf_counter() - t0
+                got = agent.precision
+                err = max(float((np.abs(agent.predict_chunk(im, s) - r) / std).max())
+                          for im, s, r in zip(images, states, ref_chunks))
+                before = _load()
+                ms = time_steps(agent, images, states, args.steps, args.warmup)
+                p50, p99 = float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
+                ok = err <= TOL_STD
+                note = f" -> ran {got} ({agent.runtime_note})" if got != prec else ""
+                print(f"  {runtime:>8} {prec:>4}: p50 {p50:6.1f} ms  p99 {p99:6.1f} ms  max {ms.max():6.1f} ms  "
+                      f"(n={len(ms)})  max|Δ| vs torch fp32 {err:.4f} action std "
+                      f"[{'ok' if ok else 'FAIL'} <= {TOL_STD}]  start {t_start:.1f} s  load {before}->{_load()}"
+                      f"{note}", flush=True)
+                verdicts.append((size, runtime, got, p50, p99, err))
+                del agent
+    print("\ntargets (2 threads):")
+    for size, t in TARGETS.items():
+        rows = [v for v in verdicts if v[0] == size]
+        if not rows:
+            continue
+        best = min(rows, key=lambda v: v[3])
+        parts = [f"p50 {best[3]:.1f} ms (target <= {t['p50']:g}: {'met' if best[3] <= t['p50'] else 'MISSED'})"]
+        if "p99" in t:
+            parts.append(f"p99 {best[4]:.1f} ms (target <= {t['p99']:g}: {'met' if best[4] <= t['p99'] else 'MISSED'})")
+        print(f"  {size[0]}x{size[1]} fastest = {best[1]} {best[2]}: " + ", ".join(parts))
+    bad = [v for v in verdicts if v[5] > TOL_STD]
+    print(f"  accuracy: {'every precision within' if not bad else f'{len(bad)} row(s) outside'} "
+          f"{TOL_STD} action std of torch fp32" + ("" if sources and isinstance(sources[0][0], str)
+                                                   else " (random weights: not meaningful)"))
+    print(f"load average after: {_load()}")
     return 0
 
 

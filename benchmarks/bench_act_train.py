@@ -36,7 +36,7 @@ def main() -> int:
 
     from squeezelab.agents.act.model import ACT, ModelSpec, act_loss
     from squeezelab.agents.act.runtime import autocast, resolve_precision
-    from squeezelab.agents.act.train import make_optimizer
+    from squeezelab.training.act import make_optimizer
     from squeezelab.config import ACTConfig
 
     if args.threads:
@@ -50,7 +50,7 @@ def main() -> int:
 
     source = None
     if args.dataset:
-        from squeezelab.agents.act.data import ChunkDataset, compute_stats, scan
+        from squeezelab.training.data import ChunkDataset, compute_stats, scan
 
         trials, _ = scan([args.dataset])
         t0 = time.perf_counter()

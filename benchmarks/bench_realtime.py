@@ -21,7 +21,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from squeezelab.agents.base import make_agent
+from squeezelab.agents.registry import make_agent
 from squeezelab.config import load_config
 from squeezelab.episodes import TIMING_ACTUAL, TIMING_SCHEDULED, TIMING_TICK, list_episodes
 from squeezelab.session import run_collection

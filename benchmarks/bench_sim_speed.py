@@ -19,7 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from squeezelab.agents.base import make_agent
+from squeezelab.agents.registry import make_agent
 from squeezelab.config import load_config
 from squeezelab.session import run_collection
 

@@ -46,8 +46,8 @@ from bleak.exc import (
 )
 
 from squeezelab.clock import Clock
-from squeezelab.config import BlePressureCfg, Config
 from squeezelab.devices import DeviceError, DeviceStatus, PressureSensor
+from squeezelab.drivers.ble_bottle_config import BleBottleConfig
 
 log = logging.getLogger(__name__)
 
@@ -148,7 +148,7 @@ class BleBottle(PressureSensor):
 
     driver = "ble"
 
-    def __init__(self, cfg: BlePressureCfg, clock: Clock, backends: BleakBackends | None = None) -> None:
+    def __init__(self, cfg: BleBottleConfig, clock: Clock, backends: BleakBackends | None = None) -> None:
         super().__init__(clock, cfg.stale_after_s)
         self.cfg = cfg
         self.backends = backends or DEFAULT_BACKENDS
@@ -323,17 +323,8 @@ class BleBottle(PressureSensor):
         return st
 
 
-def make(cfg: Config, clock: Clock, engine: object = None) -> BleBottle:
-    """The rig's factory (``squeezelab.rig.DRIVERS``)."""
-    c = cfg.rig.pressure
-    assert isinstance(c, BlePressureCfg)
-    return BleBottle(c, clock, DEFAULT_BACKENDS)
-
-
-async def probe(cfg: Config, clock: Clock, timeout: float) -> DeviceStatus:
+async def probe(c: BleBottleConfig, clock: Clock, timeout: float) -> DeviceStatus:
     """``squeezelab devices``: scan, connect, wait for a few notifications, disconnect."""
-    c = cfg.rig.pressure
-    assert isinstance(c, BlePressureCfg)
     # The scan gets most of the time; connecting and the first notification the rest.
     scan = max(0.5, 0.6 * timeout)
     short = c.model_copy(update={"scan_timeout_s": scan, "connect_timeout_s": max(0.5, timeout - scan),

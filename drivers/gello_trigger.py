@@ -35,8 +35,8 @@ from collections import Counter
 from dynamixel_sdk import COMM_RX_CORRUPT, COMM_RX_TIMEOUT, COMM_SUCCESS, PacketHandler, PortHandler
 
 from squeezelab.clock import Clock
-from squeezelab.config import Config, GelloTriggerCfg
 from squeezelab.devices import DeviceError, DeviceStatus, Stream, Trigger
+from squeezelab.drivers.gello_trigger_config import GelloTriggerConfig
 
 log = logging.getLogger(__name__)
 
@@ -142,7 +142,7 @@ class GelloTrigger(Trigger):
 
     driver = "gello"
 
-    def __init__(self, cfg: GelloTriggerCfg, clock: Clock) -> None:
+    def __init__(self, cfg: GelloTriggerConfig, clock: Clock) -> None:
         super().__init__(clock, cfg.stale_after_s)
         self.cfg = cfg
         self.angle: Stream[float] = Stream("trigger_angle")
@@ -230,25 +230,11 @@ class GelloTrigger(Trigger):
         st.detail = "; ".join(parts)
         return st
 
-    def healthy(self) -> bool:
-        return self.connected and self.is_fresh()
 
 
-def make(cfg: Config, clock: Clock, engine: object = None) -> GelloTrigger:
-    """Factory for the rig registry (``squeezelab.drivers.gello_trigger:make``)."""
-    c = cfg.rig.trigger
-    if not isinstance(c, GelloTriggerCfg):
-        raise DeviceError(f"rig.trigger is driver {c.driver!r}, not 'gello'")
-    return GelloTrigger(c, clock)
-
-
-async def probe(cfg: Config, clock: Clock, timeout: float) -> DeviceStatus:
+async def probe(c: GelloTriggerConfig, clock: Clock, timeout: float) -> DeviceStatus:
     """PING the servo and time a few reads, within ``timeout``; never raises."""
-    c = cfg.rig.trigger
-    st = DeviceStatus(kind="trigger", driver="gello", where=getattr(c, "port", ""))
-    if not isinstance(c, GelloTriggerCfg):
-        st.hint = f"rig.trigger is driver {c.driver!r}, not 'gello'"
-        return st
+    st = DeviceStatus(kind="trigger", driver="gello")
     st.where = f"{c.port} id {c.servo_id} ({c.baud} baud)"
     reader = DynamixelReader(c.port, c.baud, c.servo_id)
     done = threading.Event()

@@ -42,8 +42,8 @@ import re
 from dataclasses import dataclass
 
 from squeezelab.clock import Clock
-from squeezelab.config import Config, KernScaleCfg
 from squeezelab.devices import DeviceError, DeviceStatus, Scale, ScaleReading
+from squeezelab.drivers.kern_scale_config import KernScaleConfig
 
 from squeezelab.drivers._serial import SerialReader, log_drop, open_port, sample_probe
 
@@ -156,7 +156,7 @@ class KernScale(Scale):
 
     driver = "kern"
 
-    def __init__(self, cfg: KernScaleCfg, clock: Clock) -> None:
+    def __init__(self, cfg: KernScaleConfig, clock: Clock) -> None:
         super().__init__(clock, cfg.stale_after_s)
         self.cfg = cfg
         self.parser = KernParser()
@@ -264,13 +264,6 @@ class KernScale(Scale):
         return st
 
 
-def make(cfg: Config, clock: Clock, engine: object = None) -> KernScale:
-    """The rig's factory (``squeezelab.rig.DRIVERS``)."""
-    c = cfg.rig.scale
-    assert isinstance(c, KernScaleCfg)
-    return KernScale(c, clock)
-
-
-async def probe(cfg: Config, clock: Clock, timeout: float) -> DeviceStatus:
+async def probe(c: KernScaleConfig, clock: Clock, timeout: float) -> DeviceStatus:
     """``squeezelab devices``: open the port, wait for a few readings, close (see squeezelab.cli.devices)."""
-    return await sample_probe(make(cfg, clock), timeout, samples=2)
+    return await sample_probe(KernScale(c, clock), timeout, samples=2)

@@ -50,8 +50,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from squeezelab.clock import Clock
-from squeezelab.config import Config, MagTouchCfg
 from squeezelab.devices import DeviceError, DeviceStatus, Tactile
+from squeezelab.drivers.magtouch_config import MagTouchConfig
+from squeezelab.episodes import TACTILE_SHAPE, TAXELS
 
 from squeezelab.drivers._serial import SerialReader, log_drop, open_port, sample_probe
 from squeezelab.drivers.magtouch_calibration import CalibrationError, MagTouchCalibration, load
@@ -59,8 +60,7 @@ from squeezelab.drivers.magtouch_calibration import CalibrationError, MagTouchCa
 log = logging.getLogger(__name__)
 
 HEADER = 0xAA
-TAXELS = 4
-CHANNELS = TAXELS * 3
+CHANNELS = TAXELS * TACTILE_SHAPE[1]     # 12: (x, y, z) per taxel
 FRAME_LEN = 1 + 2 * CHANNELS            # 25 bytes
 CONFIRM = 3                             # headers in a row that establish sync
 MAX_AMBIGUOUS = 20                      # frames to wait for one candidate when there is no history
@@ -224,7 +224,7 @@ class MagTouch(Tactile):
 
     driver = "magtouch"
 
-    def __init__(self, cfg: MagTouchCfg, clock: Clock) -> None:
+    def __init__(self, cfg: MagTouchConfig, clock: Clock) -> None:
         super().__init__(clock, cfg.stale_after_s)
         self.cfg = cfg
         self.lsb = np.tile([cfg.lsb_xy_ut, cfg.lsb_xy_ut, cfg.lsb_z_ut], TAXELS)
@@ -305,7 +305,7 @@ class MagTouch(Tactile):
     def forces_for(self, field: np.ndarray) -> np.ndarray | None:
         """Field (12,) uT -> clamped, reordered (4, 3) float32 forces in N (None if not finite)."""
         assert self.calibration is not None and self.baseline is not None
-        f = self.calibration.predict(field - self.baseline).reshape(TAXELS, 3)
+        f = self.calibration.predict(field - self.baseline).reshape(TACTILE_SHAPE)
         if not np.isfinite(f).all():
             return None
         f[:, :2] = np.clip(f[:, :2], -FXY_LIMIT_N, FXY_LIMIT_N)
@@ -327,13 +327,6 @@ class MagTouch(Tactile):
         return st
 
 
-def make(cfg: Config, clock: Clock, engine: object = None) -> MagTouch:
-    """The rig's factory (``squeezelab.rig.DRIVERS``)."""
-    c = cfg.rig.tactile
-    assert isinstance(c, MagTouchCfg)
-    return MagTouch(c, clock)
-
-
-async def probe(cfg: Config, clock: Clock, timeout: float) -> DeviceStatus:
+async def probe(c: MagTouchConfig, clock: Clock, timeout: float) -> DeviceStatus:
     """``squeezelab devices``: open the port, take the baseline, wait for a few force samples, close."""
-    return await sample_probe(make(cfg, clock), timeout, samples=3)
+    return await sample_probe(MagTouch(c, clock), timeout, samples=3)

@@ -42,8 +42,8 @@ except ImportError as e:            # the wheel is there, a system library is no
     _IMPORT_PROBLEM = str(e)
 
 from squeezelab.clock import Clock
-from squeezelab.config import Config, RealSenseCfg
 from squeezelab.devices import Camera, DeviceError, DeviceStatus
+from squeezelab.drivers.realsense_config import RealSenseConfig
 
 log = logging.getLogger(__name__)
 
@@ -134,7 +134,7 @@ class RealSenseCamera(Camera):
 
     driver = "realsense"
 
-    def __init__(self, cfg: RealSenseCfg, clock: Clock) -> None:
+    def __init__(self, cfg: RealSenseConfig, clock: Clock) -> None:
         if rs is None:
             raise DeviceError(*_import_problem_hint())
         super().__init__(clock, cfg.height, cfg.width, cfg.stale_after_s)
@@ -269,25 +269,11 @@ class RealSenseCamera(Camera):
         st.detail = "; ".join(parts)
         return st
 
-    def healthy(self) -> bool:
-        return self.connected and self.is_fresh()
 
 
-def make(cfg: Config, clock: Clock, engine: object = None) -> RealSenseCamera:
-    """Factory for the rig registry (``squeezelab.drivers.realsense:make``)."""
-    c = cfg.rig.camera
-    if not isinstance(c, RealSenseCfg):
-        raise DeviceError(f"rig.camera is driver {c.driver!r}, not 'realsense'")
-    return RealSenseCamera(c, clock)
-
-
-async def probe(cfg: Config, clock: Clock, timeout: float) -> DeviceStatus:
+async def probe(c: RealSenseConfig, clock: Clock, timeout: float) -> DeviceStatus:
     """List the cameras librealsense sees and, time permitting, stream briefly; never raises."""
-    c = cfg.rig.camera
     st = DeviceStatus(kind="camera", driver="realsense")
-    if not isinstance(c, RealSenseCfg):
-        st.hint = f"rig.camera is driver {c.driver!r}, not 'realsense'"
-        return st
     if rs is None:
         st.detail, st.hint = _import_problem_hint()
         return st

@@ -50,8 +50,8 @@ from pymodbus.exceptions import ModbusException
 from pymodbus.framer import FramerType
 
 from squeezelab.clock import Clock
-from squeezelab.config import Config, SchunkCfg
 from squeezelab.devices import DeviceError, DeviceStatus, Gripper
+from squeezelab.drivers.schunk_egk_config import SchunkConfig
 
 log = logging.getLogger(__name__)
 
@@ -219,7 +219,7 @@ class SchunkEGK(Gripper):
 
     driver = "schunk"
 
-    def __init__(self, cfg: SchunkCfg, clock: Clock) -> None:
+    def __init__(self, cfg: SchunkConfig, clock: Clock) -> None:
         super().__init__(clock, cfg.stale_after_s)
         self.cfg = cfg
         self.client: AsyncModbusSerialClient | None = None
@@ -522,25 +522,17 @@ class SchunkEGK(Gripper):
         st.detail = "; ".join(parts)
         return st
 
-    def healthy(self) -> bool:
-        return self.fault is None and self.link_up and self.is_fresh()
+    def health(self) -> str | None:
+        if self.fault is not None:
+            return f"fault: {self.fault}"
+        if not self.link_up:
+            return "Modbus link down (no answer to the keep-alive polls)"
+        return super().health()
 
 
-def make(cfg: Config, clock: Clock, engine: object = None) -> SchunkEGK:
-    """Factory for the rig registry (``squeezelab.drivers.schunk_egk:make``)."""
-    c = cfg.rig.gripper
-    if not isinstance(c, SchunkCfg):
-        raise DeviceError(f"rig.gripper is driver {c.driver!r}, not 'schunk'")
-    return SchunkEGK(c, clock)
-
-
-async def probe(cfg: Config, clock: Clock, timeout: float) -> DeviceStatus:
+async def probe(c: SchunkConfig, clock: Clock, timeout: float) -> DeviceStatus:
     """Connect within ``timeout``, time a few polls, disconnect; never raises, never overruns."""
-    c = cfg.rig.gripper
-    st = DeviceStatus(kind="gripper", driver="schunk", where=getattr(c, "port", ""))
-    if not isinstance(c, SchunkCfg):
-        st.hint = f"rig.gripper is driver {c.driver!r}, not 'schunk'"
-        return st
+    st = DeviceStatus(kind="gripper", driver="schunk", where=c.port)
     g = SchunkEGK(c.model_copy(update={"connect_timeout_s": min(c.connect_timeout_s, timeout)}), clock)
     st.where = g.where
 

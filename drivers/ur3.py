@@ -48,8 +48,8 @@ import threading
 from typing import Any, Callable, Sequence
 
 from squeezelab.clock import Clock
-from squeezelab.config import Config, UR3Cfg
 from squeezelab.devices import Arm, DeviceError, DeviceStatus, MissingExtra
+from squeezelab.drivers.ur3_config import UR3Config
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +78,7 @@ class UR3Arm(Arm):
 
     driver = "ur3"
 
-    def __init__(self, cfg: UR3Cfg, clock: Clock) -> None:
+    def __init__(self, cfg: UR3Config, clock: Clock) -> None:
         super().__init__(clock)
         if not cfg.host:
             raise DeviceError("rig.arm.host is not set: the UR3's IP address is needed to connect",
@@ -387,6 +387,22 @@ class UR3Arm(Arm):
             await asyncio.to_thread(proc.join, 3.0)
         await self._kill(None)
 
+    def health(self) -> str | None:
+        """The arm holds the bottle: its process must be alive and reporting, the robot not stopped."""
+        if not self.connected:
+            return "not connected"
+        if not self.child_alive():
+            return "arm process not running (restarting)" if self._restart_task is not None else "arm process died"
+        if self.state_t is None:
+            return "no state report yet"
+        limit = max(0.25, 3.0 / self.cfg.state_hz)
+        age = self.clock.now() - self.state_t
+        if age > limit and self._in_call is None:
+            return f"no state report for {age:.2f} s (limit {limit:.2f} s): the arm process may hang"
+        if self.state and self.state.get("protective_stop"):
+            return "protective stop"
+        return None
+
     def status(self) -> DeviceStatus:
         st = super().status()
         st.connected = self.connected and self.child_alive()
@@ -409,30 +425,15 @@ class UR3Arm(Arm):
         return st
 
 
-def make(cfg: Config, clock: Clock, engine: object = None) -> UR3Arm:
-    """Factory for the rig registry (``squeezelab.drivers.ur3:make``)."""
-    missing = _sdk_missing()
-    if missing is not None:
-        raise missing
-    c = cfg.rig.arm
-    if not isinstance(c, UR3Cfg):
-        raise DeviceError(f"rig.arm is driver {c.driver!r}, not 'ur3'")
-    return UR3Arm(c, clock)
-
-
-async def probe(cfg: Config, clock: Clock, timeout: float) -> DeviceStatus:
+async def probe(c: UR3Config, clock: Clock, timeout: float) -> DeviceStatus:
     """Speak the first RTDE messages (V, v) to the robot in Python, within ``timeout``; never raises.
 
     No ur_rtde here: its handshake cannot be bounded in time.  The answer
     gives the controller version; the connect time is the latency.
     """
-    c = cfg.rig.arm
-    st = DeviceStatus(kind="arm", driver="ur3", where=getattr(c, "host", None) or "")
-    if not isinstance(c, UR3Cfg):
-        st.hint = f"rig.arm is driver {c.driver!r}, not 'ur3'"
-        return st
+    st = DeviceStatus(kind="arm", driver="ur3", where=c.host or "")
     if not c.host:
-        st.hint = f"rig.arm.host is not set in {cfg.source}: fill in the UR3's IP address"
+        st.hint = "rig.arm.host is not set: fill in the UR3's IP address"
         return st
     missing = _sdk_missing()
 

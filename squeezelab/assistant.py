@@ -1,8 +1,10 @@
-"""The person (or the simulator's stand-in) who refills bottles and starts manual trials.
+"""Who refills bottles: the simulator on the simulated rig, a person on the real one.
 
 The protocol asks the :class:`Assistant` and never asks whether the rig is
 simulated: on the simulated rig the assistant refills the simulated bottle at
 once; on the real rig it prompts the operator in the terminal and waits.
+(Who squeezes the bottle by hand in the manual trials is a device, the rig's
+:class:`~squeezelab.devices.Hand`.)
 """
 
 from __future__ import annotations
@@ -17,10 +19,6 @@ class Assistant(ABC):
     async def refill(self, bottle: int) -> None:
         """Refill the bottle standing in the holder; return when it is back."""
 
-    @abstractmethod
-    async def confirm(self, message: str) -> None:
-        """Tell the person what to do next and wait until they are ready."""
-
 
 class SimAssistant(Assistant):
     def __init__(self, engine: Any) -> None:
@@ -32,9 +30,6 @@ class SimAssistant(Assistant):
         self.engine.world.fill()
         self.refills += 1
 
-    async def confirm(self, message: str) -> None:
-        return None
-
 
 class ConsoleAssistant(Assistant):
     """Prompts on the terminal; the answer is read in a thread so the loop keeps running."""
@@ -44,6 +39,3 @@ class ConsoleAssistant(Assistant):
 
     async def refill(self, bottle: int) -> None:
         await asyncio.to_thread(self.ask, f"Bottle {bottle} is empty and in the holder: refill it, then press Enter ")
-
-    async def confirm(self, message: str) -> None:
-        await asyncio.to_thread(self.ask, f"{message} -- press Enter when ready ")

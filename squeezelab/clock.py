@@ -36,6 +36,7 @@ import sys
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from datetime import datetime, timezone
 from typing import Awaitable, Callable, Coroutine, Any
 
 
@@ -94,6 +95,15 @@ class Clock(ABC):
         """Start a task that takes part in this clock's time (see module docs)."""
         return asyncio.get_running_loop().create_task(coro, name=name)
 
+    async def wait_for_future(self, fut: "asyncio.Future[Any]", deadline: float) -> bool:
+        """Wait for ``fut`` (work running in a thread) until ``deadline``; True once it is done.
+
+        The real-time clock gives up at the deadline (the work goes on); the
+        virtual clock waits for it -- simulated time stands still meanwhile, so
+        computation costs no simulated time and the run stays deterministic."""
+        await fut
+        return True
+
     def ticker(self, rate_hz: float, start: float | None = None) -> "Ticker":
         return Ticker(self, rate_hz, start)
 
@@ -126,6 +136,11 @@ class Ticker:
     def next_deadline(self) -> float:
         """The deadline the next ``wait`` aims for (before any skipping)."""
         return self.start + self._next * self.period
+
+    def count_overrun(self) -> None:
+        """A step that did not get its work done by its deadline (e.g. a late policy answer)."""
+        self.overruns += 1
+        self.clock.overruns += 1
 
     async def wait(self) -> Tick:
         now = self.clock.now()
@@ -181,6 +196,12 @@ class RealtimeClock(Clock):
 
     def now(self) -> float:
         return time.perf_counter() - self._t0
+
+    async def wait_for_future(self, fut: "asyncio.Future[Any]", deadline: float) -> bool:
+        remaining = deadline - self.now()
+        if remaining > 0 and not fut.done():
+            await asyncio.wait({fut}, timeout=remaining)
+        return fut.done()
 
     async def sleep_until(self, deadline: float, *, precise: bool = False) -> float:
         remaining = deadline - self.now()
@@ -280,3 +301,9 @@ class VirtualClock(Clock):
 
 def make_clock(realtime: bool, rt_priority: int = 0) -> Clock:
     return RealtimeClock(rt_priority=rt_priority) if realtime else VirtualClock()
+
+
+def utc_timestamp() -> str:
+    """The wall-clock date and time now, in UTC, to the second, ISO 8601
+    (``2026-12-15T13:40:17+00:00``): for file metadata, never for control timing."""
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")

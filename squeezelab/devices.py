@@ -25,7 +25,7 @@ import math
 import threading
 from abc import ABC, abstractmethod
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, ClassVar, Generic, NamedTuple, Sequence, TypeVar
 
 import numpy as np
@@ -193,6 +193,29 @@ class Device(ABC):
         s = stream.latest()
         return s is not None and (self.clock.now() - s.t) <= self.stale_after
 
+    def health(self) -> str | None:
+        """None while the device can be trusted; otherwise one line saying why not.
+
+        Part of every device's interface: the control loop asks it, each step, of
+        exactly the devices the agent and the protocol state need.  The default
+        judges the connection and the age of the main stream; a driver adds what
+        only it knows (a dropped link, a hung child process, a fault code)."""
+        if not self.connected:
+            return "not connected"
+        streams = self.streams()
+        if not streams:
+            return None
+        s = streams[0].latest()
+        if s is None:
+            return "no reading yet"
+        age = self.clock.now() - s.t
+        if age > self.stale_after:
+            return f"stale ({age:.2f} s old, limit {self.stale_after:.2f} s)"
+        return None
+
+    def healthy(self) -> bool:
+        return self.health() is None
+
 
 # ---------------------------------------------------------------------------
 # The kinds of device of the rig
@@ -214,8 +237,10 @@ class PressureSensor(Device):
     def streams(self) -> Sequence[Stream]:
         return (self.pressure,)
 
-    def healthy(self) -> bool:
-        return self.link_up and self.is_fresh()
+    def health(self) -> str | None:
+        if not self.link_up:
+            return "link down"
+        return super().health()
 
 
 @dataclass(frozen=True, slots=True)
@@ -242,10 +267,10 @@ class Scale(Device):
 
 
 class Tactile(Device):
-    """The 2x2 tactile fingertip: (4, 3) forces in N, taxel order fixed by the driver."""
+    """The 2x2 tactile fingertip: forces in N of shape :data:`squeezelab.episodes.TACTILE_SHAPE`
+    (4 taxels x 3 axes), taxel order fixed by the driver."""
 
     kind = "tactile"
-    TAXELS: ClassVar[int] = 4
 
     def __init__(self, clock: Clock, stale_after: float = 0.25) -> None:
         super().__init__(clock, stale_after)
@@ -268,9 +293,6 @@ class Camera(Device):
 
     def streams(self) -> Sequence[Stream]:
         return (self.frames,)
-
-    def latest_frame(self) -> Sample[np.ndarray] | None:
-        return self.frames.latest()
 
 
 class Gripper(Device):
@@ -342,16 +364,34 @@ class Trigger(Device):
         return (self.value,)
 
 
-DEVICE_KINDS: dict[str, type[Device]] = {
-    "pressure": PressureSensor,
-    "scale": Scale,
-    "tactile": Tactile,
-    "camera": Camera,
-    "gripper": Gripper,
-    "arm": Arm,
-    "trigger": Trigger,
-}
+
+@dataclass(frozen=True, slots=True)
+class Instruction:
+    """What a protocol asks of the person who squeezes the bottle by hand (manual trials).
+
+    ``kind`` is one of ``person`` (a new person takes the full bottle),
+    ``upright`` (stop squeezing, hold the bottle upright), ``invert`` (turn it
+    upside down over the cup, not squeezed), ``squeeze`` (squeeze for
+    ``duration_s``, keeping the stream constant), ``empty`` (the bottle is
+    empty, put it down) and ``release`` (stop: the run is over); ``text`` is
+    the same for a person to read.
+    """
+
+    kind: str
+    text: str
+    person: int
+    trial: int = -1
+    trial_in_bottle: int = 0
+    duration_s: float = math.nan
 
 
-def finite(x: float) -> bool:
-    return isinstance(x, (int, float)) and math.isfinite(x)
+class Hand(Device):
+    """Whoever squeezes the bottle by hand in the manual trials: a person at the
+    terminal on the real rig, simulated people on the simulated one.  It has no
+    stream of its own -- the bottle's pressure is what gets recorded."""
+
+    kind = "hand"
+
+    @abstractmethod
+    async def instruct(self, instruction: Instruction) -> None:
+        """Tell the person what to do next; return once they are doing it."""

@@ -48,16 +48,15 @@ import os
 import queue
 import re
 import threading
-import time
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Sequence
+from typing import Any, Iterable, Sequence
 
 import h5py
 import numpy as np
 
 from squeezelab import SCHEMA_VERSION, __version__
+from squeezelab.clock import utc_timestamp
 
 # ---------------------------------------------------------------------------
 # Names
@@ -88,9 +87,15 @@ BOTTLE_PRESSURE = "bottle/pressure"
 # data ("pi", "teleop"); `squeezelab score` pairs such trials with the paper's Π_PI / Π_Teleop.
 TRAINED_ON = "trained_on"
 
+#: The fingertip's taxels (a 2x2 grid), each giving a 3-D force (fx, fy, fz) in N.
+TAXELS = 4
+FORCE_AXES = ("fx", "fy", "fz")
+#: Shape of one tactile reading: (taxel, axis).
+TACTILE_SHAPE: tuple[int, int] = (TAXELS, len(FORCE_AXES))
 QPOS_NAMES: tuple[str, ...] = ("width_mm",) + tuple(
-    f"taxel{i}_{axis}_n" for i in range(4) for axis in ("fx", "fy", "fz")
+    f"taxel{i}_{axis}_n" for i in range(TAXELS) for axis in FORCE_AXES
 )
+#: The policy's state: the opening, then every taxel's forces (13).
 STATE_DIM = len(QPOS_NAMES)
 AGE_NAMES: tuple[str, ...] = ("pressure", "width", "tactile", "image")
 
@@ -108,6 +113,13 @@ OPTIONAL_ATTRS = (
     "qpos_names", "age_names", "image_height", "image_width", "fault", "duration_s",
     "operator", "person", "checkpoint_id", "checkpoint_path", "dataset_id", "t_origin", TRAINED_ON,
 )
+# Root attributes `squeezelab merge` adds to each trial it copies: where it came from
+# (folder, file, rig name, run in that folder's manifest, file index, trial, bottle, sha256).
+SOURCE_ATTRS = (
+    "source_folder", "source_file", "source_rig", "source_run", "source_index", "source_trial",
+    "source_bottle", "source_sha256",
+)
+OPTIONAL_ATTRS = OPTIONAL_ATTRS + SOURCE_ATTRS + ("merged_by",)
 
 MANIFEST = "manifest.json"
 EPISODE_GLOB = "episode_*.hdf5"
@@ -310,9 +322,22 @@ class EpisodeWriter:
     def wait(self, timeout: float | None = 60.0) -> Path:
         if not self._done.wait(timeout):
             raise EpisodeWriteError(f"writer for {self.path.name} did not finish in {timeout} s")
+        self._thread.join(timeout=5.0)
         if self.error is not None:
-            raise EpisodeWriteError(f"writing {self.path.name} failed: {self.error}") from self.error
+            raise EpisodeWriteError(f"{self.path.name} could not be written: {describe_os_error(self.error)}") \
+                from self.error
         return self.path
+
+    @property
+    def failed(self) -> bool:
+        """True once the writer thread has given up (disk full, I/O error, permission)."""
+        return self.error is not None
+
+    def abort(self) -> None:
+        """Stop the writer thread without finishing the file (used when the trial is lost anyway)."""
+        if not self._finished:
+            self._finished = True
+            self._q.put(("abort", None))
 
     @property
     def done(self) -> bool:
@@ -323,29 +348,43 @@ class EpisodeWriter:
         f = None
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            f = h5py.File(self.tmp, "w", libver="latest")
+            # Not libver "latest": its superblock marks the file open-for-write until it is
+            # closed, and a file whose writer was killed then opens nowhere (h5clear needed).
+            # From v1.8 formats up, a killed writer's file reads back to its last flush.
+            f = h5py.File(self.tmp, "w", libver=("v108", "latest"))
             self._init_file(f)
             while True:
                 kind, item = self._q.get()
                 if kind == "chunk":
                     self._write_chunk(item)
                     f.flush()
+                elif kind == "abort":
+                    f.close()
+                    f = None
+                    self.tmp.unlink(missing_ok=True)
+                    return
                 elif kind == "finish":
                     stop_reason, complete, t_origin, attrs = item
                     self._finalise(f, stop_reason, complete, t_origin, attrs)
                     f.close()
                     f = None
-                    os.replace(self.tmp, self.path)
+                    _rename_no_replace(self.tmp, self.path)
                     return
         except BaseException as e:  # noqa: BLE001 - reported through wait()
             self.error = e
             if f is not None:
                 try:
-                    f.attrs["complete"] = False
-                    f.attrs["stop_reason"] = "fault"
                     f.close()
                 except Exception:  # noqa: BLE001
                     pass
+            # A file that could not be written whole is not kept half-written: the
+            # trial is reported lost (by the protocol), never left as a stray temp file.
+            if not isinstance(e, FileExistsError):
+                try:
+                    self.tmp.unlink(missing_ok=True)
+                except OSError:
+                    pass
+            # Whatever was still queued is dropped (the producer sees ``failed``).
         finally:
             self._done.set()
 
@@ -415,6 +454,27 @@ class EpisodeWriter:
         f.attrs["complete"] = complete
         t = f[TIME][...]
         f.attrs["duration_s"] = float(t[-1]) if len(t) and t[-1] > 0 else 0.0
+
+
+def _rename_no_replace(src: Path, dst: Path) -> None:
+    """Put a finished file under its final name -- never over an existing file."""
+    os.link(src, dst)           # FileExistsError if dst exists: nothing is replaced
+    os.unlink(src)
+
+
+def describe_os_error(e: BaseException) -> str:
+    """One line for an I/O failure: 'no space left on device', 'permission denied', ..."""
+    if isinstance(e, FileExistsError):
+        return f"{getattr(e, 'filename2', None) or e.filename or 'the file'} already exists (not replaced)"
+    if isinstance(e, OSError) and e.strerror:
+        return e.strerror.lower() if e.errno is not None else e.strerror
+    text = str(e).splitlines()[0] if str(e) else type(e).__name__
+    low = text.lower()
+    for key, msg in (("no space", "no space left on device"), ("errno = 28", "no space left on device"),
+                     ("permission", "permission denied"), ("errno = 5", "input/output error")):
+        if key in low:
+            return msg
+    return text[:160]
 
 
 def _attr(v: Any) -> Any:
@@ -572,14 +632,10 @@ def read_episode(
 # ---------------------------------------------------------------------------
 
 
-def _now_iso() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
-
-
 def read_manifest(folder: str | Path) -> dict[str, Any]:
     p = Path(folder) / MANIFEST
     if not p.exists():
-        return {"schema_version": SCHEMA_VERSION, "created": _now_iso(), "runs": [], "trials": []}
+        return {"schema_version": SCHEMA_VERSION, "created": utc_timestamp(), "runs": [], "trials": []}
     try:
         data = json.loads(p.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError) as e:
@@ -593,7 +649,7 @@ def write_manifest(folder: str | Path, data: dict[str, Any]) -> None:
     """Atomic: write a temporary file, then rename over the manifest."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    data["updated"] = _now_iso()
+    data["updated"] = utc_timestamp()
     data["software_version"] = __version__
     tmp = folder / f".{MANIFEST}.tmp"
     tmp.write_text(json.dumps(data, indent=1, sort_keys=False), encoding="utf-8")
@@ -612,7 +668,7 @@ def manifest_entry(path: Path, attrs: dict[str, Any], steps: int, sigma: float |
         "duration_s": round(float(attrs.get("duration_s", 0.0)), 3),
         "steps": steps,
         "sigma_pa": None if sigma is None or not math.isfinite(sigma) else round(sigma, 2),
-        "finished": _now_iso(),
+        "finished": utc_timestamp(),
     }
 
 

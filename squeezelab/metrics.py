@@ -7,7 +7,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-DISCARD_S = 2.0
+from squeezelab.paper import DISCARD_S  # the paper's discard window, 2 s
+
+__all__ = ["DISCARD_S", "LineFit", "RunningStd", "scale_fit", "sigma"]
 
 
 def sigma(time: np.ndarray, pressure: np.ndarray, discard: float = DISCARD_S) -> float:

@@ -20,8 +20,10 @@ from typing import Any
 import numpy as np
 
 from squeezelab.episodes import COMMAND_WIDTH, read_episode
-from squeezelab.metrics import DISCARD_S, scale_fit, sigma
-from squeezelab.scoring import BIN_CAP_PA, BIN_WIDTH_PA, ScoreReport, histogram
+from squeezelab.metrics import scale_fit, sigma
+from squeezelab.paper import DISCARD_S
+from squeezelab.paper import HIST_BIN_WIDTH_PA as BIN_WIDTH_PA, HIST_CAP_PA as BIN_CAP_PA
+from squeezelab.scoring import ScoreReport, histogram
 
 INSTALL_HINT = "pip install 'squeezelab[plot]'"
 

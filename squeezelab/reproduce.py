@@ -23,14 +23,12 @@ trained; nothing here adjusts anything after seeing the policies' scores.
 from __future__ import annotations
 
 import asyncio
-import functools
 import hashlib
 import json
 import math
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable
 
@@ -38,32 +36,23 @@ import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from squeezelab import __version__
+from squeezelab import __version__, paper
+from squeezelab.clock import utc_timestamp
 from squeezelab.config import Config
-
-PAPER = {
-    "manual": {"n": 34, "mean": None, "sd": None, "best": 105.0, "label": "Manual"},
-    "pi": {"n": 42, "mean": 30.0, "sd": 7.0, "best": None, "label": "PI"},
-    "teleop": {"n": 42, "mean": 126.0, "sd": 58.0, "best": None, "label": "Teleop"},
-    "eval_pi": {"n": 32, "mean": 93.0, "sd": 30.0, "best": None, "label": "Π_PI"},
-    "eval_teleop": {"n": 32, "mean": 144.0, "sd": 56.0, "best": None, "label": "Π_Teleop"},
-}
-PAPER_P_PI_BETTER = 0.78
-PAPER_TELEOP_BEATS_MANUAL = 0.40
 
 
 @dataclass(frozen=True)
 class StudyPlan:
     """How big each stage is; ``quick`` is the smoke-test size."""
 
-    manual_people: int = 5
-    pi_trials: int = 42
-    pi_bottles: int = 5
-    teleop_trials: int = 42
-    teleop_bottles: int = 5
-    constant_speed: float = 0.6
-    eval_trials: int = 32
-    eval_bottles: int = 4
+    manual_people: int = paper.MANUAL_PEOPLE
+    pi_trials: int = paper.DATASETS[paper.PI].n
+    pi_bottles: int = paper.TRAIN_BOTTLES
+    teleop_trials: int = paper.DATASETS[paper.TELEOP].n
+    teleop_bottles: int = paper.TRAIN_BOTTLES
+    constant_speed: float = paper.CONSTANT_SPEEDS_MM_S[0]
+    eval_trials: int = paper.DATASETS[paper.ACT_PI].n
+    eval_bottles: int = paper.EVAL_BOTTLES
     train_steps: int | None = None         # None: agents.act.steps
     quick: bool = False
 
@@ -112,7 +101,7 @@ class Study:
     def _save(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
         data = {"software_version": __version__, "seed": self.seed, "plan": asdict(self.plan),
-                "updated": _now(), "stages": {k: asdict(v) for k, v in self.records.items()}}
+                "updated": utc_timestamp(), "stages": {k: asdict(v) for k, v in self.records.items()}}
         tmp = self.state_path.with_suffix(".json.tmp")
         tmp.write_text(json.dumps(data, indent=1), encoding="utf-8")
         tmp.replace(self.state_path)
@@ -139,7 +128,7 @@ class Study:
         return bool(r and r.done and r.params == self.params(stage))
 
     def mark(self, stage: str, seconds: float, summary: dict[str, Any]) -> None:
-        self.records[stage] = StageRecord(True, self.params(stage), round(seconds, 1), _now(), summary)
+        self.records[stage] = StageRecord(True, self.params(stage), round(seconds, 1), utc_timestamp(), summary)
         self._save()
 
     def folder(self, stage: str) -> Path:
@@ -199,22 +188,16 @@ class Study:
 
     def _collect(self, stage: str, agent_name: str, trials: int | None, bottles: int | None, seed: int,
                  tick: Callable[[float], None], **kw: Any) -> dict[str, Any]:
-        from squeezelab.agents.base import make_agent
+        from squeezelab.agents.registry import make_agent
         from squeezelab.session import run_collection
 
         out = self._fresh(stage)
         cfg = self.cfg.model_copy(deep=True)
         cfg.seed = seed
-        setup = None
         attrs: dict[str, Any] = {}
-        p_init = None
         if agent_name == "teleop":
-            from squeezelab.sim.operator import plug_operator
-            setup = functools.partial(plug_operator, cfg=cfg.sim.operator)
-            p_init = cfg.agents.teleop.p_init
-            attrs["operator"] = "model"
+            attrs["operator"] = cfg.rig.trigger.WHO       # who squeezes is the rig's trigger driver
         if agent_name == "constant":
-            p_init = cfg.agents.constant.p_init
             attrs["speed_mm_s"] = kw["speed"]
         agent = make_agent(agent_name, cfg, **kw)
         n = {"done": 0}
@@ -224,20 +207,19 @@ class Study:
             tick(n["done"] / trials if trials else 0.5)
 
         outcome = asyncio.run(run_collection(cfg, agent, out, trials=trials, bottles=bottles, console=self.console,
-                                             live=False, agent_attrs=attrs, p_init_mode=p_init, on_trial=on_trial,
-                                             needs_trigger=agent_name == "teleop", setup=setup))
-        return _results_summary(outcome.status.results)
+                                             live=False, agent_attrs=attrs, on_trial=on_trial,
+                                             needs_trigger=agent_name == "teleop"))
+        return _results_summary(_checked(outcome))
 
     def stage_manual(self, tick: Callable[[float], None]) -> dict[str, Any]:
-        from squeezelab.protocols.manual import run_manual
-        from squeezelab.sim.hand import plug_people
+        from squeezelab.session import run_manual
 
         out = self._fresh("manual")
         cfg = self.cfg.model_copy(deep=True)
         cfg.seed = self.seed
         outcome = asyncio.run(run_manual(cfg, out, people=self.plan.manual_people, trials=None, console=self.console,
-                                         live=False, setup=functools.partial(plug_people, cfg=cfg.sim.hand)))
-        return _results_summary(outcome.status.results)
+                                         live=False))         # who squeezes is the rig's hand driver
+        return _results_summary(_checked(outcome))
 
     def stage_pi(self, tick: Callable[[float], None]) -> dict[str, Any]:
         return self._collect("pi", "pi", self.plan.pi_trials, self.plan.pi_bottles, self.seed + 1, tick)
@@ -251,7 +233,7 @@ class Study:
 
     # ------------------------------------------------------------------ learning stages
     def _train(self, stage: str, data: str, tick: Callable[[float], None]) -> dict[str, Any]:
-        from squeezelab.agents.act.train import TrainOptions, train
+        from squeezelab.training.act import TrainOptions, train
 
         out = self.folder(stage)
         act_cfg = self.cfg.agents.act.model_copy(deep=True)
@@ -274,18 +256,16 @@ class Study:
         return self._train("train_teleop", "teleop", tick)
 
     def _eval(self, stage: str, ckpt_stage: str, tick: Callable[[float], None]) -> dict[str, Any]:
-        from squeezelab.agents.act.policy import ACTAgent
+        from squeezelab.agents.act.policy import ACTAgent, agent_options
         from squeezelab.session import run_collection
 
         out = self._fresh(stage)
         cfg = self.cfg.model_copy(deep=True)
         cfg.seed = self.seed + 3                     # the same bottles for both policies
         a = cfg.agents.act
-        agent = ACTAgent.from_checkpoint(self.folder(ckpt_stage), temporal_ensemble_coeff=a.temporal_ensemble_coeff,
-                                         precision=a.precision, threads=a.threads, compile=a.compile)
+        agent = ACTAgent.from_checkpoint(self.folder(ckpt_stage), **agent_options(a))
         agent.check_rig(cfg)
-        attrs = {"checkpoint_id": agent.checkpoint_id, "checkpoint_path": str(agent.path),
-                 "trained_on": agent.trained_on, "policy_precision": agent.precision}
+        attrs = agent.episode_attrs()
         trials = self.plan.eval_trials
         n = {"done": 0}
 
@@ -295,7 +275,7 @@ class Study:
 
         outcome = asyncio.run(run_collection(cfg, agent, out, trials=trials, bottles=self.plan.eval_bottles,
                                              console=self.console, live=False, agent_attrs=attrs, on_trial=on_trial))
-        s = _results_summary(outcome.status.results)
+        s = _results_summary(_checked(outcome))
         lat = agent.latency_summary()
         if lat:
             s["policy_step_p50_ms"] = round(lat["p50_ms"], 1)
@@ -316,8 +296,16 @@ class Study:
         return {"report": str(path)}
 
 
-def _now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+def _checked(outcome: Any) -> list[Any]:
+    """A stage's trials -- or the end of the study when the run was stopped or lost anything:
+    a stage is recorded as done only when every trial of it was written."""
+    from squeezelab.dataset import DatasetWriteError
+
+    if outcome.interrupted:
+        raise KeyboardInterrupt
+    if not outcome.ok:
+        raise DatasetWriteError("; ".join(outcome.lost) or f"the stage stopped: {outcome.stop_reason}")
+    return outcome.status.results
 
 
 def _results_summary(results: list[Any]) -> dict[str, Any]:

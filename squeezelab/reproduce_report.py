@@ -1,37 +1,66 @@
-"""The report of ``squeezelab reproduce``: our table beside the paper's, the figures, the honest comparison."""
+"""The report of ``squeezelab reproduce``: our table beside the paper's, the figures, the honest comparison.
+
+The trials are scored by :mod:`squeezelab.scoring` (the same σ, discard window
+and left-out rules as ``squeezelab score``); the paper's figures come from
+:mod:`squeezelab.paper`.  This module does not import :mod:`squeezelab.reproduce`:
+it takes any object with the few attributes of :class:`StudyLike`.
+"""
 
 from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Mapping, Protocol
 
 import numpy as np
 
-from squeezelab import __version__
-from squeezelab.episodes import list_episodes, read_episode
-from squeezelab.metrics import sigma
-from squeezelab.scoring import auc_better, bootstrap_auc, gaussian_p_better
-
-if TYPE_CHECKING:
-    from squeezelab.reproduce import Study
-
-DATASETS = ("manual", "pi", "teleop", "eval_pi", "eval_teleop")
+from squeezelab import __version__, paper
+from squeezelab.config import Config
+from squeezelab.episodes import list_episodes
+from squeezelab.scoring import ScoreReport, auc_better, bootstrap_auc, build_report, gaussian_p_better, score_paths
 
 
-def _scores(folder: Path, discard: float = 2.0) -> tuple[np.ndarray, list[Path], int, int]:
-    """σ of the complete trials of a folder, their paths, and how many trials there were / were complete."""
-    sig, paths, n = [], [], 0
-    for p in list_episodes(folder):
-        n += 1
-        ep = read_episode(p, gripper=False)
-        if not ep.complete:
+class StudyLike(Protocol):
+    """What the report reads of a study (:class:`squeezelab.reproduce.Study` is one)."""
+
+    out: Path
+    seed: int
+    plan: Any          # .quick, .constant_speed
+    cfg: Config
+    records: Mapping[str, Any]   # stage -> record with .seconds and .summary
+
+    def folder(self, stage: str) -> Path: ...
+
+
+#: The stages whose trials the report scores, in the table's order, and the paper dataset each one is.
+DATASETS: dict[str, str] = {
+    "manual": paper.MANUAL,
+    "pi": paper.PI,
+    "teleop": paper.TELEOP,
+    "eval_pi": paper.ACT_PI,
+    "eval_teleop": paper.ACT_TELEOP,
+}
+
+
+def _score_stages(study: StudyLike) -> tuple[dict[str, dict[str, Any]], ScoreReport | None]:
+    """Score every stage's folder with :func:`squeezelab.scoring.score_paths` (grouped by folder).
+
+    Returns, per stage, the σ of its scored trials, their paths, how many trial files there
+    were and how many were scored; and the report itself (None when no folder exists)."""
+    folders = {stage: study.folder(stage) for stage in DATASETS}
+    present = [str(f) for f in folders.values() if f.exists()]
+    report = score_paths(present, by="dataset") if present else None
+    data: dict[str, dict[str, Any]] = {}
+    for stage, folder in folders.items():
+        key = str(folder)
+        if report is None or not folder.exists():
+            data[stage] = {"scores": np.array([]), "paths": [], "n": 0, "complete": 0}
             continue
-        s = sigma(ep.time, ep.pressure, discard)
-        if math.isfinite(s):
-            sig.append(s)
-            paths.append(p)
-    return np.array(sig), paths, n, len(sig)
+        scored = [t for t in report.trials if t.dataset == key]
+        left = [x for x in report.left_out if x.dataset == key]
+        data[stage] = {"scores": np.array([t.sigma_pa for t in scored]), "paths": [Path(t.path) for t in scored],
+                       "n": len(scored) + len(left), "complete": len(scored)}
+    return data, report
 
 
 def _fmt(x: float | None, f: str = ".0f") -> str:
@@ -45,32 +74,27 @@ def _pm(a: np.ndarray) -> str:
     return f"{a.mean():.0f} ± {sd:.0f}"
 
 
-def write_report(study: "Study") -> Path:
-    from squeezelab.reproduce import PAPER, PAPER_P_PI_BETTER, PAPER_TELEOP_BEATS_MANUAL
-
+def write_report(study: StudyLike) -> Path:
     out = study.out
     figs = out / "figures"
     figs.mkdir(parents=True, exist_ok=True)
-    data: dict[str, dict[str, Any]] = {}
-    for ds in DATASETS:
-        folder = study.folder(ds)
-        s, paths, n, n_ok = _scores(folder) if folder.exists() else (np.array([]), [], 0, 0)
-        data[ds] = {"scores": s, "paths": paths, "n": n, "complete": n_ok}
+    data, scored = _score_stages(study)
+    discard = scored.discard_s if scored is not None else paper.DISCARD_S
 
     lines: list[str] = []
     w = lines.append
     w("# squeezelab reproduce: the study on the simulated rig\n")
     w(f"software {__version__}; seed {study.seed}; plan {'quick' if study.plan.quick else 'full'}; "
       f"rig `{study.cfg.rig.name}` ({'simulated' if study.cfg.rig.all_sim else 'real'})\n")
-    w("## Scores (σ of the bottle pressure after the first 2 s, Pa; complete trials)\n")
+    w(f"## Scores (σ of the bottle pressure after the first {discard:g} s, Pa; complete trials)\n")
     w("| dataset | trials (complete) | σ mean ± sd | best | paper: trials | paper: σ mean ± sd | paper: best |")
     w("|---|---|---|---|---|---|---|")
-    for ds in DATASETS:
-        d, p = data[ds], PAPER[ds]
-        paper_pm = f"{p['mean']:.0f} ± {p['sd']:.0f}" if p["mean"] is not None else "—"
+    for ds, key in DATASETS.items():
+        d, p = data[ds], paper.DATASETS[key]
+        paper_pm = f"{p.mean:.0f} ± {p.sd:.0f}" if p.mean is not None and p.sd is not None else "—"
         best = _fmt(float(d["scores"].min())) if len(d["scores"]) else "—"
-        w(f"| {p['label']} | {d['n']} ({d['complete']}) | {_pm(d['scores'])} | {best} | {p['n']} | {paper_pm} | "
-          f"{_fmt(p['best'])} |")
+        w(f"| {p.label} | {d['n']} ({d['complete']}) | {_pm(d['scores'])} | {best} | {p.n} | {paper_pm} | "
+          f"{_fmt(p.best)} |")
     w("")
 
     a, b = data["eval_pi"]["scores"], data["eval_teleop"]["scores"]
@@ -81,7 +105,7 @@ def write_report(study: "Study") -> Path:
         lo, hi = bootstrap_auc(a, b)
         w("| P[Π_PI scores better than Π_Teleop] | ours | paper |")
         w("|---|---|---|")
-        w(f"| Gaussian, Φ((μ_T − μ_PI) / √(σ_PI² + σ_T²)) | {g:.0%} | {PAPER_P_PI_BETTER:.0%} |")
+        w(f"| Gaussian, Φ((μ_T − μ_PI) / √(σ_PI² + σ_T²)) | {g:.0%} | {paper.P_PI_BETTER:.0%} |")
         w(f"| empirical (Mann–Whitney AUC), 95 % bootstrap interval | {auc:.0%} [{lo:.0%}, {hi:.0%}] | — |")
         w("")
         verdict = ("matches the paper's ordering: the policy trained on PI demonstrations scores better"
@@ -97,16 +121,16 @@ def write_report(study: "Study") -> Path:
     if len(m) and len(t):
         best_m = float(m.min())
         share = float((t < best_m).mean())
-        share_paper_ref = float((t < 105.0).mean())
+        share_paper_ref = float((t < paper.BEST_MANUAL_PA).mean())
         w(f"{share:.0%} of the teleop demonstrations score better than the best manual trial ({best_m:.0f} Pa); "
-          f"the paper: {PAPER_TELEOP_BEATS_MANUAL:.0%} (best manual 105 Pa). Against the paper's 105 Pa: "
-          f"{share_paper_ref:.0%}.\n")
+          f"the paper: {paper.TELEOP_BEATS_BEST_MANUAL:.0%} (best manual {paper.BEST_MANUAL_PA:.0f} Pa). "
+          f"Against the paper's {paper.BEST_MANUAL_PA:.0f} Pa: {share_paper_ref:.0%}.\n")
     else:
         w("No manual or teleop trials to compare.\n")
 
     # Figures
     w("## Figures\n")
-    made = _figures(study, data, figs)
+    made = _figures(study, data, scored, figs)
     for title, rel in made:
         w(f"![{title}]({rel})\n")
     if not made:
@@ -133,17 +157,18 @@ def write_report(study: "Study") -> Path:
     return path
 
 
-def _figures(study: "Study", data: dict[str, dict[str, Any]], figs: Path) -> list[tuple[str, str]]:
+def _figures(study: StudyLike, data: dict[str, dict[str, Any]], scored: ScoreReport | None,
+             figs: Path) -> list[tuple[str, str]]:
     try:
         from squeezelab.plots import PlotsUnavailable, score_histograms, trial_figure
-        from squeezelab.scoring import score_paths
     except ImportError:
         return []
     made: list[tuple[str, str]] = []
-    folders = [study.folder(ds) for ds in DATASETS if study.folder(ds).exists()]
     try:
-        if folders:
-            report = score_paths(folders, by="agent", reference="paper")
+        if scored is not None and scored.trials:
+            # the same scored trials, grouped by agent: one panel per paper dataset, with its figures
+            report = build_report(scored.trials, scored.left_out, by="agent", discard=scored.discard_s,
+                                  reference="paper")
             score_histograms(report, figs / "histograms.png")
             made.append(("score histograms (25 Pa bins, > 400 gathered)", "figures/histograms.png"))
         pi = data["pi"]
@@ -166,15 +191,20 @@ def _discussion(data: dict[str, dict[str, Any]]) -> str:
         s = data[ds]["scores"]
         return float(s.mean()) if len(s) else math.nan
 
+    def theirs(ds: str) -> str:
+        return f"{paper.DATASETS[DATASETS[ds]].mean:.0f}"
+
     parts = []
     parts.append(
         f"The demonstrations were calibrated to the paper before any policy was trained: PI {mean('pi'):.0f} Pa "
-        f"(paper 30), teleop {mean('teleop'):.0f} Pa (paper 126), manual {mean('manual'):.0f} Pa mean. "
+        f"(paper {theirs('pi')}), teleop {mean('teleop'):.0f} Pa (paper {theirs('teleop')}), "
+        f"manual {mean('manual'):.0f} Pa mean. "
         "The learned policies were then trained and evaluated once, and their scores are reported as measured."
     )
     if math.isfinite(mean("eval_pi")) and math.isfinite(mean("eval_teleop")):
         parts.append(
-            f"Π_PI scored {mean('eval_pi'):.0f} Pa and Π_Teleop {mean('eval_teleop'):.0f} Pa (paper 93 and 144). "
+            f"Π_PI scored {mean('eval_pi'):.0f} Pa and Π_Teleop {mean('eval_teleop'):.0f} Pa "
+            f"(paper {theirs('eval_pi')} and {theirs('eval_teleop')}). "
             "Differences from the paper have several candidate causes that this run does not separate: far fewer "
             "training steps than a GPU affords (a 2-core CPU budget), a smaller wrist image (72x96 against 340x480), "
             "a rendered camera whose stream is a few pixels wide, and a simulated fingertip whose forces carry the "

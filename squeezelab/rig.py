@@ -1,63 +1,31 @@
 """The rig: one device of each kind, built from the config's driver names.
 
-The registry maps ``(kind, driver)`` to a factory given as ``"module:attr"``
-so that a driver's SDK is imported only when that driver is used; a missing
-extra becomes a one-line hint (:class:`~squeezelab.devices.MissingExtra`).
-
-Every factory has the same signature: ``factory(cfg, clock, engine)`` where
-``engine`` is the simulator (for ``sim`` drivers) or ``None``.
+Which device serves each kind is the driver registry's business
+(:mod:`squeezelab.registry`): the config names a driver per kind
+(``rig.<kind>.driver``), the registry knows its device class and builds it
+(:meth:`~squeezelab.registry.DriverSpec.build`).  A driver's SDK is imported
+only when that driver is built; a missing extra becomes a one-line hint
+(:class:`~squeezelab.devices.MissingExtra`).  The simulator
+(:class:`~squeezelab.sim.engine.SimEngine`) is created when any device built is
+simulated -- the twins, the operator model on the trigger, the simulated
+people's hand -- and handed to each simulated device's constructor.
 """
 
 from __future__ import annotations
 
 import asyncio
-import importlib
 import logging
-from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable
+from dataclasses import dataclass, field, fields
+from typing import Any, Iterable
 
 from squeezelab.clock import Clock
 from squeezelab.config import Config
 from squeezelab.devices import (
-    Arm, Camera, Device, DeviceError, Gripper, MissingExtra, PressureSensor, Scale, Tactile, Trigger,
+    Arm, Camera, Device, DeviceError, Gripper, Hand, PressureSensor, Scale, Tactile, Trigger,
 )
+from squeezelab.registry import KINDS
 
 log = logging.getLogger(__name__)
-
-#: (kind, driver) -> "module:factory", and the extra that provides its SDK.
-DRIVERS: dict[tuple[str, str], tuple[str, str | None]] = {
-    ("pressure", "sim"): ("squeezelab.sim.devices:SimPressure", None),
-    ("scale", "sim"): ("squeezelab.sim.devices:SimScale", None),
-    ("tactile", "sim"): ("squeezelab.sim.devices:SimTactile", None),
-    ("camera", "sim"): ("squeezelab.sim.devices:SimCamera", None),
-    ("gripper", "sim"): ("squeezelab.sim.devices:SimGripper", None),
-    ("arm", "sim"): ("squeezelab.sim.devices:SimArm", None),
-    ("trigger", "sim"): ("squeezelab.sim.devices:SimTrigger", None),
-    ("pressure", "ble"): ("squeezelab.drivers.ble_bottle:make", None),
-    ("scale", "kern"): ("squeezelab.drivers.kern_scale:make", None),
-    ("tactile", "magtouch"): ("squeezelab.drivers.magtouch:make", None),
-    ("camera", "realsense"): ("squeezelab.drivers.realsense:make", "realsense"),
-    ("gripper", "schunk"): ("squeezelab.drivers.schunk_egk:make", "gripper"),
-    ("arm", "ur3"): ("squeezelab.drivers.ur3:make", "ur"),
-    ("trigger", "gello"): ("squeezelab.drivers.gello_trigger:make", "gello"),
-}
-
-KINDS = ("pressure", "scale", "tactile", "camera", "gripper", "arm", "trigger")
-
-
-def _load(kind: str, driver: str) -> Callable[..., Device]:
-    try:
-        target, extra = DRIVERS[(kind, driver)]
-    except KeyError:
-        raise DeviceError(f"no driver {driver!r} for the {kind}") from None
-    module, attr = target.split(":")
-    try:
-        mod = importlib.import_module(module)
-    except ModuleNotFoundError as e:
-        if extra is not None and e.name and not e.name.startswith("squeezelab"):
-            raise MissingExtra(driver, e.name, extra) from None
-        raise
-    return getattr(mod, attr)
 
 
 @dataclass
@@ -74,13 +42,15 @@ class Rig:
     arm: Arm | None = None
     camera: Camera | None = None
     trigger: Trigger | None = None
+    hand: Hand | None = None
     engine: Any = None          # SimEngine when any device is simulated
     assistant: Any = None       # who refills bottles (squeezelab.assistant)
     tasks: list[asyncio.Task] = field(default_factory=list)
 
     @property
     def sim(self) -> bool:
-        return self.cfg.rig.all_sim
+        """Every device of this rig is simulated."""
+        return self.cfg.rig.simulated(self.devices())
 
     def devices(self) -> dict[str, Device]:
         out: dict[str, Device] = {}
@@ -135,21 +105,17 @@ class Rig:
 
 #: What the robot protocol needs; the camera and the trigger come when configured (and asked for).
 ROBOT_KINDS = ("pressure", "scale", "tactile", "gripper", "arm")
+#: What the robot rig builds by default: every kind but those asked for by name.
+_ON_REQUEST = ("trigger", "hand")
+
+assert set(KINDS) <= {f.name for f in fields(Rig)}, "Rig needs a field for every kind of device"
 
 
-def build_rig(cfg: Config, clock: Clock, seed: int | None = None, *, trigger: bool = False,
-              kinds: Iterable[str] | None = None) -> Rig:
-    """Build (not connect) the rig the config describes.
-
-    ``kinds`` builds only those devices, for a protocol that needs fewer
-    (the manual trials need only ``("pressure",)``); each one named must be
-    configured.  ``None`` builds the robot rig: every configured device, the
-    trigger only when ``trigger`` is true.
-    """
-    drivers = cfg.rig.drivers()
+def rig_kinds(cfg: Config, *, trigger: bool = False, kinds: Iterable[str] | None = None) -> tuple[str, ...]:
+    """The kinds :func:`build_rig` builds for these arguments (in :data:`KINDS` order), drivers
+    ``none`` left out."""
     if kinds is None:
-        wanted = {k for k in KINDS if k != "trigger" or trigger}
-        required: tuple[str, ...] = ROBOT_KINDS
+        wanted = {k for k in KINDS if k not in _ON_REQUEST or (k == "trigger" and trigger)}
     else:
         wanted = set(kinds)
         unknown = wanted - set(KINDS)
@@ -157,34 +123,42 @@ def build_rig(cfg: Config, clock: Clock, seed: int | None = None, *, trigger: bo
             raise DeviceError(f"no device kind {', '.join(sorted(unknown))} (known: {', '.join(KINDS)})")
         if "pressure" not in wanted:
             raise DeviceError("every rig needs the pressure sensor (the instrumented bottle)")
-        required = tuple(k for k in KINDS if k in wanted)
+    specs = cfg.rig.specs()
+    return tuple(k for k in KINDS if k in wanted and specs[k].used)
+
+
+def build_rig(cfg: Config, clock: Clock, seed: int | None = None, *, trigger: bool = False,
+              kinds: Iterable[str] | None = None) -> Rig:
+    """Build (not connect) the rig the config describes.
+
+    ``kinds`` builds only those devices, for a protocol that needs other ones
+    (the manual trials: ``("pressure", "hand")``); each one named must be
+    configured.  ``None`` builds the robot rig: every configured device, the
+    trigger only when ``trigger`` is true, no hand.
+    """
+    required = ROBOT_KINDS if kinds is None else tuple(k for k in KINDS if k in set(kinds))
+    built = rig_kinds(cfg, trigger=trigger, kinds=kinds)
+    specs = cfg.rig.specs(built)
+    for kind in required:
+        if kind not in built:
+            raise DeviceError(f"the rig needs a {kind}, but rig.{kind}.driver = 'none'")
     # An unset address is a message here, never a connection attempt.
-    cfg.require_settings(k for k in KINDS if k in wanted and drivers[k] not in ("sim", "none"))
+    cfg.require_settings(k for k, s in specs.items() if s.real)
     engine = None
-    if any(drivers[k] == "sim" for k in wanted):
+    if any(s.simulated for s in specs.values()):
         from squeezelab.sim.engine import SimEngine
 
         engine = SimEngine(cfg, clock, cfg.seed if seed is None else seed)
-    made: dict[str, Device | None] = {}
-    for kind in KINDS:
-        driver = drivers[kind]
-        if driver == "none" or kind not in wanted:
-            made[kind] = None
-            continue
-        factory = _load(kind, driver)
-        made[kind] = factory(cfg, clock, engine if driver == "sim" else None)
-    for kind in required:
-        if made[kind] is None:
-            raise DeviceError(f"the rig needs a {kind}")
+    made: dict[str, Device] = {kind: s.build(cfg, clock, engine) for kind, s in specs.items()}
     from squeezelab.assistant import ConsoleAssistant, SimAssistant
 
     # "auto": the simulator refills a simulated bottle; a real one needs a person.
-    if cfg.rig.refill == "auto" and drivers["pressure"] == "sim":
+    if cfg.rig.refill == "auto" and specs["pressure"].simulated:
         assistant = SimAssistant(engine)
     else:
         assistant = ConsoleAssistant()
     rig = Rig(cfg=cfg, clock=clock, engine=engine, assistant=assistant, **made)  # type: ignore[arg-type]
-    if engine is not None and made["gripper"] is not None and drivers["gripper"] != "sim":
+    if engine is not None and "gripper" in specs and not specs["gripper"].simulated:
         g = rig.gripper
 
         def width() -> float | None:

@@ -39,7 +39,7 @@ Comparisons of two groups A and B (:func:`compare`), lower σ being better
     (lowest) σ -- the paper's "40 % of the teleoperation demonstrations score
     better than the best-case manual performance".
 
-The paper's figures (:data:`PAPER`, ``--reference paper``) and the pairing rule
+The paper's figures (:data:`PAPER`, from :mod:`squeezelab.paper`; ``--reference paper``) and the pairing rule
     A group is matched to one of the paper's datasets by its trials' attributes:
     ``agent`` = ``"manual"``, ``"teleop"`` or ``"pi"`` match the manual, Teleop
     and PI datasets; ``agent`` = ``"act"`` with ``trained_on`` = ``"pi"`` or
@@ -63,15 +63,17 @@ from typing import Any, Iterable, Literal, Sequence
 
 import numpy as np
 
+from squeezelab import paper
 from squeezelab.episodes import (
     PRESSURE, TIME, TRAINED_ON, EpisodeError, list_episodes, read_episode,
 )
 from squeezelab.metrics import DISCARD_S, scale_fit, sigma
+from squeezelab.paper import PaperFigures
 
 GroupBy = Literal["agent", "dataset"]
 
-BIN_WIDTH_PA = 25.0
-BIN_CAP_PA = 400.0
+BIN_WIDTH_PA = paper.HIST_BIN_WIDTH_PA
+BIN_CAP_PA = paper.HIST_CAP_PA
 
 LEFT_OUT_REASONS = ("incomplete", "too short", "unreadable")
 BOOTSTRAP_REPS = 2000
@@ -157,9 +159,9 @@ def group_key(agent: str, trained_on: str | None, dataset: str, by: GroupBy) -> 
 
 def reference_key(agent: str | None, trained_on: str | None) -> str | None:
     """The paper dataset (a key of :data:`PAPER`) a trial's attributes match, or None."""
-    if agent in ("manual", "teleop", "pi"):
+    if agent in (paper.MANUAL, paper.TELEOP, paper.PI):
         return agent
-    if agent == "act" and trained_on in ("pi", "teleop"):
+    if agent == "act" and trained_on in (paper.PI, paper.TELEOP):
         return f"act:{trained_on}"
     return None
 
@@ -385,33 +387,18 @@ def histogram(scores: Sequence[float], width: float = BIN_WIDTH_PA, cap: float =
 # ---------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class PaperFigures:
-    """What the paper reports for one of its five datasets (None: not reported)."""
+# All of them live in squeezelab.paper; these names are the same objects.
 
-    label: str
-    n: int
-    mean: float | None
-    sd: float | None
-    best: float | None
+PAPER: dict[str, PaperFigures] = paper.DATASETS
+"""The paper's datasets, keyed by :func:`reference_key` (:data:`squeezelab.paper.DATASETS`)."""
 
-
-PAPER: dict[str, PaperFigures] = {
-    "manual": PaperFigures("Manual", 34, None, None, 105.0),
-    "teleop": PaperFigures("Teleop", 42, 126.0, 58.0, None),
-    "pi": PaperFigures("PI", 42, 30.0, 7.0, None),
-    "act:teleop": PaperFigures("Π_Teleop", 32, 144.0, 56.0, None),
-    "act:pi": PaperFigures("Π_PI", 32, 93.0, 30.0, None),
-}
-"""The paper's datasets, keyed by :func:`reference_key`."""
-
-PAPER_P_BETTER: dict[tuple[str, str], float] = {("act:pi", "act:teleop"): 0.78}
+PAPER_P_BETTER: dict[tuple[str, str], float] = paper.P_BETTER
 """P[A better than B] as the paper states it (Gaussian; 78 %)."""
 
-PAPER_BEATS_BEST: dict[tuple[str, str], float] = {("teleop", "manual"): 0.40}
+PAPER_BEATS_BEST: dict[tuple[str, str], float] = paper.BEATS_BEST
 """Share of A's trials better than B's best, as the paper states it (40 %)."""
 
-_PAPER_ORDER = ("manual", "teleop", "pi", "act:teleop", "act:pi")
+_PAPER_ORDER = paper.ORDER
 
 
 # ---------------------------------------------------------------------------

@@ -12,7 +12,7 @@ torch = pytest.importorskip("torch")
 
 from squeezelab.cli import main  # noqa: E402
 from squeezelab.episodes import list_episodes, read_episode  # noqa: E402
-from test_act_support import CAMERA, act_ckpt, act_data, tiny_toml  # noqa: E402,F401
+from fakes.act import CAMERA, tiny_toml  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -68,7 +68,7 @@ def test_bad_checkpoint_and_data_errors(tmp_path, capsys):
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"nope")
     assert main(["eval", "--checkpoint", str(junk), "--trials", "1", "--out", str(tmp_path / "e"), "-q"]) == 2
-    assert "not a readable checkpoint" in capsys.readouterr().err
+    assert "not a squeezelab ACT checkpoint" in capsys.readouterr().err
     empty = tmp_path / "empty"
     empty.mkdir()
     assert main(["train", str(empty), "--out", str(tmp_path / "ck"), "--steps", "1", "-q"]) == 1

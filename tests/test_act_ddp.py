@@ -13,7 +13,6 @@ import pytest
 torch = pytest.importorskip("torch")
 dist = pytest.importorskip("torch.distributed")
 
-from test_act_support import act_data  # noqa: E402,F401
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -21,7 +20,7 @@ HELPER = """
 import json, os, sys
 from pathlib import Path
 from squeezelab.agents.act.checkpoint import weights_id
-from squeezelab.agents.act.train import TrainOptions, train
+from squeezelab.training.act import TrainOptions, train
 from squeezelab.config import ACTConfig
 
 data, out = Path(sys.argv[1]), Path(sys.argv[2])

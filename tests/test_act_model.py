@@ -13,7 +13,7 @@ from squeezelab.agents.act.model import (  # noqa: E402
     ACT, ModelSpec, act_loss, sine_embedding_2d, sine_table_1d,
 )
 from squeezelab.config import ACTConfig  # noqa: E402
-from test_act_support import act_data, tiny  # noqa: E402,F401
+from fakes.act import tiny  # noqa: E402
 
 
 def spec(**kw) -> ModelSpec:
@@ -157,8 +157,8 @@ def test_position_embeddings():
 def test_loss_falls_on_a_tiny_dataset(act_data):
     """A few dozen steps on three trials: the executed prediction (zero latent) fits the training
     chunks much better than at the start."""
-    from squeezelab.agents.act.data import ChunkDataset, compute_stats, scan
-    from squeezelab.agents.act.train import make_optimizer
+    from squeezelab.training.data import ChunkDataset, compute_stats, scan
+    from squeezelab.training.act import make_optimizer
 
     torch.manual_seed(0)
     trials, _ = scan([act_data])

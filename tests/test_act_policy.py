@@ -14,10 +14,11 @@ from squeezelab.agents.act.checkpoint import (  # noqa: E402
     CheckpointError, load_checkpoint, save_checkpoint, weights_id,
 )
 from squeezelab.agents.act.policy import ACTAgent, SpecMismatch, TemporalEnsembler  # noqa: E402
-from squeezelab.agents.base import AGENTS, Observation, TrialContext, make_agent  # noqa: E402
+from squeezelab.agents.base import Observation, TrialContext  # noqa: E402
+from squeezelab.agents.registry import AGENTS, make_agent  # noqa: E402
 from squeezelab.config import ConfigError  # noqa: E402
 from squeezelab.episodes import QPOS_NAMES  # noqa: E402
-from test_act_support import CAMERA, act_ckpt, act_data, rig_config  # noqa: E402,F401
+from fakes.act import CAMERA, rig_config  # noqa: E402
 
 
 def obs(seed: int = 0, hw=CAMERA) -> Observation:

@@ -1,11 +1,12 @@
 """A policy slower than the control period: the real-time loop keeps its deadlines and counts overruns.
 
 The ACT agent runs in the real control loop (:class:`squeezelab.loop.ControlLoop`)
-on the simulated rig paced by the :class:`~squeezelab.clock.RealtimeClock`.
-Some of its steps are made artificially slow (a sleep longer than two
-control periods).  The loop must skip the deadlines it missed, count them as
-overruns, and keep every later step on the original 15 Hz grid -- never
-stretch the period.
+on the simulated rig paced by the :class:`~squeezelab.clock.RealtimeClock`.  It
+runs in the loop's worker thread (``runs_off_loop``), so the event loop -- and
+with it every sensor -- keeps going while it computes.  Some of its steps are
+made artificially slow (a sleep longer than two control periods).  Each step
+whose answer is not there by its deadline holds the previous command and counts
+as an overrun; the loop never skips or stretches a deadline.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from squeezelab.episodes import PHASE_REGULATE  # noqa: E402
 from squeezelab.loop import ControlLoop, RunControl  # noqa: E402
 from squeezelab.rig import build_rig  # noqa: E402
 from squeezelab.safety import SafeGripper  # noqa: E402
-from test_act_support import CAMERA, act_ckpt, act_data  # noqa: E402,F401  (act_ckpt needs act_data)
+from fakes.act import CAMERA  # noqa: E402  (fixtures act_data, act_ckpt: conftest.py)
 
 SLOW_STEPS = (3, 9)        # agent calls that take SLOW_S extra
 SLOW_S = 0.165             # 2.5 periods at 15 Hz: exactly one whole deadline is missed
@@ -46,28 +47,29 @@ class SlowACT(ACTAgent):
 
 
 class TickLog:
-    """Stands in for the episode recorder: keeps each step's tick."""
+    """Stands in for the episode recorder: keeps each step's tick and the agent's answer."""
 
     def __init__(self) -> None:
         self.ticks: list[tuple[int, float, float]] = []
+        self.answers: list[float] = []
+        self.writer = self          # the loop asks ``recorder.writer.failed``
+        self.failed = False
 
     def record(self, rec) -> None:
         self.ticks.append((rec.tick, rec.scheduled, rec.actual))
+        self.answers.append(rec.agent_action)
 
 
 async def test_slow_policy_keeps_deadlines_and_counts_overruns(act_ckpt):
     cfg = load_config(None, overrides={
-        "rig.camera.height": CAMERA[0], "rig.camera.width": CAMERA[1], "rig.clock": "realtime",
-        # the sim devices cannot publish while the agent blocks the event loop: no false staleness
-        "rig.pressure.stale_after_s": 2.0, "rig.gripper.stale_after_s": 2.0, "rig.tactile.stale_after_s": 2.0,
-        "rig.camera.stale_after_s": 2.0})
+        "rig.camera.height": CAMERA[0], "rig.camera.width": CAMERA[1], "rig.clock": "realtime"})
+    agent = SlowACT(*_loaded(act_ckpt), threads=1)     # loading blocks: before the rig runs
     clock = RealtimeClock()
     rig = build_rig(cfg, clock, seed=0)
     await rig.connect()
     rig.start()
     try:
         await clock.sleep(0.3)                       # let every sensor publish once
-        agent = SlowACT(*_loaded(act_ckpt), threads=1)
         period = 1.0 / cfg.protocol.rate_hz
         gripper = SafeGripper(rig.gripper, cfg.safety, period)
         gripper.sync_target()
@@ -75,29 +77,31 @@ async def test_slow_policy_keeps_deadlines_and_counts_overruns(act_ckpt):
         log = TickLog()
         ticker = clock.ticker(cfg.protocol.rate_hz)
         agent.reset(None)
-        res = await loop.run(agent, ticker, phase=PHASE_REGULATE, t_origin=ticker.start,
+        res = await loop.run(agent, ticker, phase=PHASE_REGULATE, t_origin=ticker.start, needs=("pressure",),
                              stop=lambda o: "timeout" if len(log.ticks) >= STEPS else None, recorder=log)
+        # The sensors kept publishing while the policy computed (the default stale limits held).
+        fresh_ages = [rig.pressure.pressure.latest().t, rig.tactile.forces.latest().t]
     finally:
+        loop.worker.close()
         await rig.close()
     assert res.stop == "timeout", res
     idx = [t[0] for t in log.ticks]
-    gaps = [b - a - 1 for a, b in zip(idx, idx[1:])]
-    # every missed deadline is counted, in the ticker and in the clock
-    assert ticker.overruns == sum(gaps) == clock.overruns
-    # each slow step (and only a slow step) missed deadlines: one on an idle machine
-    # (2.5 periods), two if the machine is so loaded that the step ran past 3 periods
-    assert [i for i, g in enumerate(gaps) if g] == list(SLOW_STEPS), gaps
-    assert all(1 <= g <= 2 for g in gaps if g)
+    # no deadline was skipped: the loop was never frozen
+    assert idx == list(range(idx[0], idx[0] + len(idx)))
+    held = [i for i, a in enumerate(log.answers) if math.isnan(a)]
+    # every step whose answer was late held the command and counted as an overrun
+    assert len(held) == loop.held == ticker.overruns == clock.overruns
+    # the slow calls (and only they, plus the steps that found the worker still busy) held
+    assert held and held[0] == SLOW_STEPS[0]
+    assert all(any(0 <= i - s <= 3 for s in SLOW_STEPS) or i > SLOW_STEPS[1] for i in held)
+    assert len(held) <= 2 * 4
     # deadlines stay on the original grid: start + index * period, never shifted
     for index, scheduled, actual in log.ticks:
         assert math.isclose(scheduled, ticker.start + index * period, abs_tol=1e-9)
         assert actual >= scheduled - 1e-6
-    # after a slow step the loop catches up at once (the late tick) and is back on time
-    # by the next one: the run did not stretch -- its ticks span exactly (last index) periods
-    on_time = [a - s for k, (i, s, a) in enumerate(log.ticks) if k - 1 not in SLOW_STEPS]
+    on_time = [a - s for (i, s, a) in log.ticks]
     assert statistics.median(on_time) < 0.25 * period
-    span_indices = idx[-1] - idx[0]
-    assert span_indices == len(idx) - 1 + sum(gaps)
+    assert max(fresh_ages) >= log.ticks[-1][2] - 0.25
 
 
 def _loaded(path):

@@ -15,12 +15,12 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from squeezelab.agents.act.checkpoint import load_checkpoint  # noqa: E402
-from squeezelab.agents.act.data import (  # noqa: E402
+from squeezelab.training.data import (  # noqa: E402
     ChunkDataset, DatasetError, ShardedSampler, compute_stats, regulation_slice, scan, split,
 )
-from squeezelab.agents.act.train import TrainError  # noqa: E402
+from squeezelab.training.act import TrainError  # noqa: E402
 from squeezelab.episodes import list_episodes, read_episode  # noqa: E402
-from test_act_support import CAMERA, act_ckpt, act_data, collect, tiny_toml, train_tiny  # noqa: E402,F401
+from fakes.act import CAMERA, collect, tiny_toml, train_tiny  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from squeezelab.agents.base import Observation, TrialContext, make_agent
+from squeezelab.agents.base import Observation, TrialContext
+from squeezelab.agents.registry import make_agent
 from squeezelab.agents.constant import ConstantSpeedAgent
 from squeezelab.agents.pi import PIAgent
 from squeezelab.config import Config, SafetyCfg

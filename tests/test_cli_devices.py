@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import subprocess
 import sys
@@ -18,17 +19,18 @@ from squeezelab.cli.devices import hint_for, probe_real
 from squeezelab.clock import RealtimeClock
 from squeezelab.config import load_config
 from squeezelab.devices import DeviceError, DeviceStatus, MissingExtra
-from squeezelab import rig as rig_module
+from squeezelab import registry
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "data" / "rigs" / "paper.toml"
-KINDS = ["pressure", "scale", "tactile", "camera", "gripper", "arm", "trigger"]
+KINDS = list(registry.KINDS)
 
 
 def run_cli(*args: str, timeout: float = 60.0) -> tuple[subprocess.CompletedProcess, float]:
     t0 = time.perf_counter()
+    # stdin is not a terminal: the person driver (who answers prompts) is then not ready either
     proc = subprocess.run([sys.executable, "-m", "squeezelab", "devices", *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=ROOT)
+                          timeout=timeout, cwd=ROOT, stdin=subprocess.DEVNULL)
     return proc, time.perf_counter() - t0
 
 
@@ -46,6 +48,7 @@ def test_paper_rig_with_nothing_plugged_in(tmp_path: Path) -> None:
     by = {r["kind"]: r for r in rows}
     assert "no such port" in by["scale"]["hint"] and "no such port" in by["tactile"]["hint"]
     assert by["pressure"]["driver"] == "ble" and by["pressure"]["where"] == "EB:9D:08:1A:E8:FD"
+    assert by["hand"]["driver"] == "person" and "terminal" in by["hand"]["hint"]
 
 
 def test_paper_rig_table_as_shipped() -> None:
@@ -53,7 +56,7 @@ def test_paper_rig_table_as_shipped() -> None:
     assert proc.returncode == 1
     assert elapsed < 15.0
     out = proc.stdout
-    assert "/7 ready" in out
+    assert f"/{len(KINDS)} ready" in out
     for kind in KINDS:
         assert f"{kind}:" in out                        # one hint line per device that is not ready
 
@@ -112,6 +115,14 @@ def test_bad_config_exits_2(tmp_path: Path) -> None:
 # ---------------------------------------------------------------------------
 
 
+def use_probe(monkeypatch: pytest.MonkeyPatch, kind: str, driver: str, probe: str) -> None:
+    """Register ``probe`` ("module:function") for the driver, for this test only."""
+    spec = registry.spec(kind, driver)
+    new = dataclasses.replace(spec, probe=probe)
+    monkeypatch.setitem(registry._BY_KIND[kind], driver, new)
+    monkeypatch.setitem(registry._BY_CLASS, spec.config, new)
+
+
 def install(monkeypatch: pytest.MonkeyPatch, name: str, **attrs) -> str:
     mod = types.ModuleType(name)
     for k, v in attrs.items():
@@ -149,7 +160,7 @@ async def test_probe_contract_edge_cases(monkeypatch: pytest.MonkeyPatch) -> Non
     }
     for name, (attrs, state) in cases.items():
         install(monkeypatch, name, **attrs)
-        monkeypatch.setitem(rig_module.DRIVERS, ("gripper", "schunk"), (f"{name}:make", "gripper"))
+        use_probe(monkeypatch, "gripper", "schunk", f"{name}:probe")
         t0 = time.perf_counter()
         row = await probe_real("gripper", cfg, clock, timeout=0.3)
         assert row.state == state, (name, row)
@@ -160,7 +171,7 @@ async def test_probe_contract_edge_cases(monkeypatch: pytest.MonkeyPatch) -> Non
             assert row.status.hint
 
     # A module that does not exist yet, and one whose SDK is missing.
-    monkeypatch.setitem(rig_module.DRIVERS, ("arm", "ur3"), ("squeezelab.drivers.not_written_yet:make", "ur"))
+    use_probe(monkeypatch, "arm", "ur3", "squeezelab.drivers.not_written_yet:probe")
     row = await probe_real("arm", cfg, clock, timeout=0.3)
     assert row.state == "not implemented" and row.status.where == "127.0.0.1"
 
@@ -171,7 +182,7 @@ async def test_probe_contract_edge_cases(monkeypatch: pytest.MonkeyPatch) -> Non
             return None
 
     monkeypatch.setattr(sys, "meta_path", [Finder(), *sys.meta_path])
-    monkeypatch.setitem(rig_module.DRIVERS, ("arm", "ur3"), ("tests_fake_sdk_user:make", "ur"))
+    use_probe(monkeypatch, "arm", "ur3", "tests_fake_sdk_user:probe")
     row = await probe_real("arm", cfg, clock, timeout=0.3)
     assert row.state == "absent" and row.status.hint == "pip install 'squeezelab[ur]'"
 
@@ -200,3 +211,10 @@ def test_hints_and_cells_print_brackets_as_they_are() -> None:
     assert "pip install 'squeezelab[ur]'" in out
     assert "no module [rtde_control]" in out
     assert "[::1]:30004" in out
+
+
+def test_the_docs_list_every_registered_driver() -> None:
+    """docs/real-rig.md holds the registry's table of drivers as it is (regenerate it with
+    ``python -m squeezelab.registry``)."""
+    text = (ROOT / "docs" / "real-rig.md").read_text(encoding="utf-8")
+    assert registry.markdown_table() in text

@@ -14,7 +14,7 @@ from squeezelab import cli
 from squeezelab.cli import main
 from squeezelab.episodes import PRESSURE, TIME, episode_name
 from squeezelab.scoring import bootstrap_auc
-from test_scoring import RATE, write_trial
+from fakes.trials import RATE, write_trial
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

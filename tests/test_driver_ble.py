@@ -18,7 +18,7 @@ from pydantic import ValidationError
 
 from fakes.fake_ble import PRESSURE_CHAR, FakeAir, FakeBottle
 from squeezelab.clock import RealtimeClock
-from squeezelab.config import BlePressureCfg, load_config
+from squeezelab.drivers.ble_bottle_config import BleBottleConfig
 from squeezelab.devices import DeviceError
 from squeezelab.drivers import ble_bottle
 from squeezelab.drivers.ble_bottle import Backoff, BleakBackends, BleBottle, PayloadDecoder
@@ -67,11 +67,11 @@ async def rig():
     await bottle.stop()
 
 
-def cfg_for(bottle: FakeBottle, **kw) -> BlePressureCfg:
+def cfg_for(bottle: FakeBottle, **kw) -> BleBottleConfig:
     base = dict(address=bottle.address, scan_timeout_s=1.0, connect_timeout_s=2.0, reconnect_min_s=0.05,
                 reconnect_max_s=0.4, first_sample_timeout_s=3.0, silent_reconnect_s=0.6, stale_after_s=0.25)
     base.update(kw)
-    return BlePressureCfg(**base)
+    return BleBottleConfig(**base)
 
 
 class Running:
@@ -238,8 +238,7 @@ async def test_no_bluetooth_stack_is_a_clear_error(rig, clock: RealtimeClock, br
 async def test_probe(rig, clock: RealtimeClock, monkeypatch: pytest.MonkeyPatch) -> None:
     air, bottle, backends = rig
     monkeypatch.setattr(ble_bottle, "DEFAULT_BACKENDS", backends)
-    cfg = load_config(None)
-    cfg.rig.pressure = cfg_for(bottle)
+    cfg = cfg_for(bottle)
     status = await ble_bottle.probe(cfg, clock, 2.0)
     assert status.connected and status.rate_hz > 10 and status.where == bottle.address
     assert not bottle.connected                                       # the probe let go
@@ -262,6 +261,6 @@ def test_payload_decoder_and_format_checks() -> None:
     assert d16.decode(struct.pack("<H", 10132)) == (101320.0, None)
     for bad in ("<fs", "<", "not a format", "<ffff"):
         with pytest.raises(ValidationError):
-            BlePressureCfg(address="AA:BB", payload_format=bad)
+            BleBottleConfig(address="AA:BB", payload_format=bad)
     with pytest.raises(ValidationError):
-        BlePressureCfg(address="AA:BB", reconnect_min_s=5.0, reconnect_max_s=1.0)
+        BleBottleConfig(address="AA:BB", reconnect_min_s=5.0, reconnect_max_s=1.0)

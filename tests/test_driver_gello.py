@@ -19,7 +19,8 @@ from dynamixel_sdk import COMM_SUCCESS, GroupSyncRead, PacketHandler, PortHandle
 
 from fakes.fake_dynamixel import FakeDynamixelBus, crc16, packet, stuff, unstuff
 from squeezelab.clock import RealtimeClock
-from squeezelab.config import Config, ConfigError, GelloTriggerCfg
+from squeezelab.config import ConfigError
+from squeezelab.drivers.gello_trigger_config import GelloTriggerConfig
 from squeezelab.devices import DeviceError
 from squeezelab.drivers import gello_trigger
 from squeezelab.drivers.gello_trigger import GelloTrigger, squeeze
@@ -31,11 +32,11 @@ def clock() -> RealtimeClock:
     return RealtimeClock(switch_interval_s=None)
 
 
-def trigger_cfg(bus: FakeDynamixelBus, **over: object) -> GelloTriggerCfg:
+def trigger_cfg(bus: FakeDynamixelBus, **over: object) -> GelloTriggerConfig:
     base = dict(port=bus.port, baud=57600, servo_id=7, open_deg=20.0, closed_deg=-22.0, poll_hz=150.0,
                 retry_backoff_s=0.05, stale_after_s=0.3)
     base.update(over)
-    return GelloTriggerCfg(**base)
+    return GelloTriggerConfig(**base)
 
 
 async def until(cond, timeout: float = 10.0) -> bool:
@@ -196,35 +197,29 @@ async def test_connect_without_a_servo_fails_with_a_hint() -> None:
         with pytest.raises(DeviceError, match="no answer from Dynamixel id 7") as e:
             await trig.connect()
         assert "baud" in (e.value.hint or "")
-    trig = GelloTrigger(GelloTriggerCfg(port="/dev/ttyNO_SUCH_U2D2"), clock())
+    trig = GelloTrigger(GelloTriggerConfig(port="/dev/ttyNO_SUCH_U2D2"), clock())
     with pytest.raises(DeviceError, match="no such port"):
         await trig.connect()
-
-
-def config_with(trigger: GelloTriggerCfg) -> Config:
-    cfg = Config()
-    cfg.rig.trigger = trigger
-    return cfg
 
 
 async def test_probe() -> None:
     with FakeDynamixelBus(7) as bus:
         bus.servo().set_degrees(5.0)
-        st = await gello_trigger.probe(config_with(trigger_cfg(bus)), clock(), timeout=3.0)
+        st = await gello_trigger.probe(trigger_cfg(bus), clock(), timeout=3.0)
         assert st.connected and st.hint is None and st.rate_hz > 0
         assert "XL330-M288-T" in st.detail and "5.0 deg" in st.detail
         bus.silent = True
         t0 = time.monotonic()
-        st = await gello_trigger.probe(config_with(trigger_cfg(bus)), clock(), timeout=1.0)
+        st = await gello_trigger.probe(trigger_cfg(bus), clock(), timeout=1.0)
         assert time.monotonic() - t0 < 1.5
         assert not st.connected and st.hint
-    st = await gello_trigger.probe(config_with(GelloTriggerCfg(port="/dev/ttyNO_SUCH_U2D2")), clock(), timeout=1.0)
+    st = await gello_trigger.probe(GelloTriggerConfig(port="/dev/ttyNO_SUCH_U2D2"), clock(), timeout=1.0)
     assert not st.connected and "plugged in" in st.hint
 
 
 def test_config_rejects_equal_angles() -> None:
     with pytest.raises(ValueError, match="differ"):
-        GelloTriggerCfg(open_deg=10.0, closed_deg=10.2)
+        GelloTriggerConfig(open_deg=10.0, closed_deg=10.2)
 
 
 # ---------------------------------------------------------------------------

@@ -9,7 +9,7 @@ import pytest
 
 from fakes.fake_kern import ERROR_LINE, FakeKernScale, kern_line
 from squeezelab.clock import RealtimeClock
-from squeezelab.config import Config, KernScaleCfg, load_config
+from squeezelab.drivers.kern_scale_config import KernScaleConfig
 from squeezelab.devices import DeviceError
 from squeezelab.drivers import kern_scale
 from squeezelab.drivers._serial import port_hint
@@ -84,8 +84,8 @@ def test_parser_resynchronises_after_garbage() -> None:
 # ---------------------------------------------------------------------------
 
 
-def kern_cfg(port: str, **kw) -> KernScaleCfg:
-    return KernScaleCfg(port=port, answer_timeout_s=WAIT, tare_timeout_s=WAIT, **kw)
+def kern_cfg(port: str, **kw) -> KernScaleConfig:
+    return KernScaleConfig(port=port, answer_timeout_s=WAIT, tare_timeout_s=WAIT, **kw)
 
 
 async def test_continuous_readings_in_order(clock: RealtimeClock) -> None:
@@ -214,7 +214,7 @@ async def test_unplug_and_replug(clock: RealtimeClock) -> None:
 
 async def test_no_answer_hints_at_mode_and_baud(clock: RealtimeClock) -> None:
     with FakeKernScale(mode="polled") as fake:       # a scale not set to AU PC stays silent
-        dev = KernScale(KernScaleCfg(port=fake.port, answer_timeout_s=0.5), clock)
+        dev = KernScale(KernScaleConfig(port=fake.port, answer_timeout_s=0.5), clock)
         with pytest.raises(DeviceError) as err:
             await dev.connect()
     assert "AU PC" in err.value.hint and "9600" in err.value.hint
@@ -222,7 +222,7 @@ async def test_no_answer_hints_at_mode_and_baud(clock: RealtimeClock) -> None:
 
 
 async def test_missing_port_is_a_clear_error(clock: RealtimeClock, tmp_path) -> None:
-    dev = KernScale(KernScaleCfg(port=str(tmp_path / "ttyUSB7")), clock)
+    dev = KernScale(KernScaleConfig(port=str(tmp_path / "ttyUSB7")), clock)
     with pytest.raises(DeviceError) as err:
         await dev.connect()
     assert "no such port" in err.value.hint
@@ -234,16 +234,9 @@ def test_port_hints() -> None:
     assert "in use" in port_hint(OSError(errno.EBUSY, "busy"), "/dev/ttyUSB0")
 
 
-def with_scale(cfg: Config, port: str) -> Config:
-    cfg = cfg.model_copy(deep=True)
-    cfg.rig.scale = KernScaleCfg(port=port)
-    return cfg
-
-
 async def test_probe(clock: RealtimeClock, tmp_path) -> None:
-    base = load_config(None)
     with FakeKernScale(rate_hz=20.0, weight=lambda: 1.0) as fake:
-        ok = await kern_scale.probe(with_scale(base, fake.port), clock, 3.0)
+        ok = await kern_scale.probe(KernScaleConfig(port=fake.port), clock, 3.0)
     assert ok.connected and ok.rate_hz > 0 and ok.driver == "kern" and fake.port in ok.where
-    missing = await kern_scale.probe(with_scale(base, str(tmp_path / "nope")), clock, 1.0)
+    missing = await kern_scale.probe(KernScaleConfig(port=str(tmp_path / "nope")), clock, 1.0)
     assert not missing.connected and "no such port" in missing.hint

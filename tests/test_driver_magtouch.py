@@ -17,7 +17,7 @@ import pytest
 
 from fakes.fake_magtouch import LSB, FakeFingertip, encode_frame
 from squeezelab.clock import RealtimeClock
-from squeezelab.config import MagTouchCfg, load_config
+from squeezelab.drivers.magtouch_config import MagTouchConfig
 from squeezelab.devices import DeviceError
 from squeezelab.drivers import magtouch
 from squeezelab.drivers import magtouch_calibration as mc
@@ -189,8 +189,8 @@ def test_unwrapper_wraps_and_rejects() -> None:
 # ---------------------------------------------------------------------------
 
 
-def tactile_cfg(port: str, calibration: str | None, **kw) -> MagTouchCfg:
-    return MagTouchCfg(port=port, calibration=calibration, baseline_samples=kw.pop("baseline_samples", 40),
+def tactile_cfg(port: str, calibration: str | None, **kw) -> MagTouchConfig:
+    return MagTouchConfig(port=port, calibration=calibration, baseline_samples=kw.pop("baseline_samples", 40),
                        baseline_timeout_s=WAIT, **kw)
 
 
@@ -301,12 +301,11 @@ async def test_refuses_without_a_usable_calibration(clock: RealtimeClock, tmp_pa
 
 
 async def test_probe(clock: RealtimeClock, tmp_path: Path) -> None:
-    cfg = load_config(None)
     with FakeFingertip(rate_hz=200.0) as fake:
-        cfg.rig.tactile = tactile_cfg(fake.port, str(mc.save(tmp_path / "c.npz", mc.linear(0.01))))
+        cfg = tactile_cfg(fake.port, str(mc.save(tmp_path / "c.npz", mc.linear(0.01))))
         status = await magtouch.probe(cfg, clock, 4.0)
     assert status.connected and status.rate_hz > 20 and fake.port in status.where
-    cfg.rig.tactile = tactile_cfg(str(tmp_path / "ttyACM9"), None)
+    cfg = tactile_cfg(str(tmp_path / "ttyACM9"), None)
     missing = await magtouch.probe(cfg, clock, 1.0)
     assert not missing.connected and "no such port" in missing.hint
 
@@ -367,8 +366,8 @@ def test_calibration_file_errors(tmp_path: Path) -> None:
 
 
 def test_config_defaults_and_checks() -> None:
-    c = MagTouchCfg()
+    c = MagTouchConfig()
     assert c.baseline_samples == 100 and c.taxel_order == [3, 2, 0, 1]
     assert (c.lsb_xy_ut, c.lsb_z_ut) == (0.150, 0.242)
     with pytest.raises(ValueError):
-        MagTouchCfg(taxel_order=[0, 0, 1, 2])
+        MagTouchConfig(taxel_order=[0, 0, 1, 2])

@@ -20,7 +20,9 @@ import pytest
 import pyrealsense2 as rs
 
 from squeezelab.clock import RealtimeClock
-from squeezelab.config import Config, RealSenseCfg
+from squeezelab import registry
+from squeezelab.config import Config
+from squeezelab.drivers.realsense_config import RealSenseConfig
 from squeezelab.devices import DeviceError
 from squeezelab.drivers import realsense
 from squeezelab.drivers.realsense import RealSenseCamera, Resizer, axis_weights, crop_box
@@ -84,11 +86,11 @@ async def until(cond, timeout: float = 15.0) -> bool:
     return True
 
 
-def cam_cfg(path: Path, **over: object) -> RealSenseCfg:
+def cam_cfg(path: Path, **over: object) -> RealSenseConfig:
     base = dict(playback_file=str(path), capture_width=W, capture_height=H, fps=FPS, format="rgb8",
                 height=60, width=80, playback_realtime=False, stale_after_s=0.3, frame_timeout_s=0.2)
     base.update(over)
-    return RealSenseCfg(**base)
+    return RealSenseConfig(**base)
 
 
 async def collect(cam: RealSenseCamera, n: int) -> list:
@@ -213,7 +215,7 @@ async def test_a_mode_the_stream_does_not_have_is_a_clear_error(tmp_path: Path) 
 # ---------------------------------------------------------------------------
 
 
-def config_with(camera: RealSenseCfg) -> Config:
+def config_with(camera: RealSenseConfig) -> Config:
     cfg = Config()
     cfg.rig.camera = camera
     return cfg
@@ -221,7 +223,7 @@ def config_with(camera: RealSenseCfg) -> Config:
 
 async def test_probe_of_the_live_camera_returns_within_the_timeout() -> None:
     t0 = time.monotonic()
-    st = await realsense.probe(config_with(RealSenseCfg()), clock(), timeout=5.0)
+    st = await realsense.probe(RealSenseConfig(), clock(), timeout=5.0)
     assert time.monotonic() - t0 < 5.5
     if len(rs.context().query_devices()) == 0:          # CI: no camera attached
         assert not st.connected and "no RealSense camera found" in st.detail and "USB 3" in st.hint
@@ -231,12 +233,10 @@ async def test_probe_of_the_live_camera_returns_within_the_timeout() -> None:
 
 async def test_probe_of_a_recording(tmp_path: Path) -> None:
     path = record(tmp_path / "probe.db3", [np.zeros((H, W, 3), np.uint8)] * 30)
-    st = await realsense.probe(config_with(cam_cfg(path, playback_realtime=True)), clock(), timeout=4.0)
+    st = await realsense.probe(cam_cfg(path, playback_realtime=True), clock(), timeout=4.0)
     assert st.connected and "playback" in st.detail and st.rate_hz > 0
 
 
 def test_registry_builds_the_driver(tmp_path: Path) -> None:
-    from squeezelab.rig import _load
-
-    cam = _load("camera", "realsense")(config_with(cam_cfg(tmp_path / "x.db3")), clock(), None)
+    cam = registry.spec("camera", "realsense").build(config_with(cam_cfg(tmp_path / "x.db3")), clock())
     assert isinstance(cam, RealSenseCamera) and (cam.height, cam.width) == (60, 80)

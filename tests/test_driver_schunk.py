@@ -18,7 +18,9 @@ import pytest
 
 from fakes.fake_bks import CMD_ACK, CMD_MOVE_POS, CMD_STOP, ERR_MOVE_BLOCKED, FakeBKS
 from squeezelab.clock import RealtimeClock
-from squeezelab.config import Config, SchunkCfg
+from squeezelab import registry
+from squeezelab.config import Config
+from squeezelab.drivers.schunk_egk_config import SchunkConfig
 from squeezelab.devices import DeviceError
 from squeezelab.drivers import schunk_egk
 from squeezelab.drivers.schunk_egk import SchunkEGK, decode, describe_error, encode
@@ -30,11 +32,11 @@ def clock() -> RealtimeClock:
     return RealtimeClock(switch_interval_s=None)
 
 
-def cfg_for(fake: FakeBKS, **over: object) -> SchunkCfg:
+def cfg_for(fake: FakeBKS, **over: object) -> SchunkConfig:
     # Loopback is fast, but the test machine is shared: answer timeouts are generous.
     base = dict(port=fake.url, slave=fake.slave, timeout_s=0.25, retries=0, connect_timeout_s=5.0)
     base.update(over)
-    return SchunkCfg(**base)
+    return SchunkConfig(**base)
 
 
 @contextlib.asynccontextmanager
@@ -249,7 +251,7 @@ async def test_wrong_slave_id_fails_connect_with_a_hint() -> None:
 
 
 async def test_missing_port_is_a_clear_error() -> None:
-    g = SchunkEGK(SchunkCfg(port="/dev/ttyNO_SUCH_ADAPTER"), clock())
+    g = SchunkEGK(SchunkConfig(port="/dev/ttyNO_SUCH_ADAPTER"), clock())
     with pytest.raises(DeviceError, match="no such port") as e:
         await g.connect()
     assert "plugged in" in (e.value.hint or "")
@@ -260,7 +262,7 @@ async def test_missing_port_is_a_clear_error() -> None:
 # ---------------------------------------------------------------------------
 
 
-def config_with(gripper: SchunkCfg) -> Config:
+def config_with(gripper: SchunkConfig) -> Config:
     cfg = Config()
     cfg.rig.gripper = gripper
     return cfg
@@ -269,7 +271,7 @@ def config_with(gripper: SchunkCfg) -> Config:
 async def test_probe_reports_a_live_gripper() -> None:
     fake = await FakeBKS().start()
     try:
-        st = await schunk_egk.probe(config_with(cfg_for(fake)), clock(), timeout=5.0)
+        st = await schunk_egk.probe(cfg_for(fake), clock(), timeout=5.0)
         assert st.connected and st.hint is None
         assert st.latency_s is not None and st.latency_s > 0 and st.rate_hz > 0
         assert "EGK_40_M_B" in st.detail
@@ -283,18 +285,15 @@ async def test_probe_returns_within_its_timeout_when_nothing_answers() -> None:
     try:
         loop = asyncio.get_running_loop()
         t0 = loop.time()
-        st = await schunk_egk.probe(config_with(cfg_for(fake, timeout_s=0.5, retries=3)), clock(), timeout=1.0)
+        st = await schunk_egk.probe(cfg_for(fake, timeout_s=0.5, retries=3), clock(), timeout=1.0)
         assert loop.time() - t0 < 1.0 + 0.5
         assert not st.connected and st.hint
     finally:
         await fake.stop()
-    st = await schunk_egk.probe(config_with(SchunkCfg(port="/dev/ttyNO_SUCH_ADAPTER")), clock(), timeout=1.0)
+    st = await schunk_egk.probe(SchunkConfig(port="/dev/ttyNO_SUCH_ADAPTER"), clock(), timeout=1.0)
     assert not st.connected and "plugged in" in st.hint
 
 
 def test_registry_builds_the_driver() -> None:
-    from squeezelab.rig import _load
-
-    factory = _load("gripper", "schunk")
-    g = factory(config_with(SchunkCfg(port="socket://127.0.0.1:1")), clock(), None)
+    g = registry.spec("gripper", "schunk").build(config_with(SchunkConfig(port="socket://127.0.0.1:1")), clock())
     assert isinstance(g, SchunkEGK) and g.where.startswith("socket://")

@@ -30,7 +30,9 @@ import pytest
 
 from fakes.fake_rtde import MOVEJ, MOVEL, STOPL, FakeURController
 from squeezelab.clock import RealtimeClock
-from squeezelab.config import Config, UR3Cfg
+from squeezelab import registry
+from squeezelab.config import Config
+from squeezelab.drivers.ur3_config import UR3Config
 from squeezelab.devices import DeviceError
 from squeezelab.drivers import ur3
 from squeezelab.drivers.ur3 import UR3Arm
@@ -64,7 +66,7 @@ def fake() -> Iterator[FakeURController]:
         ctl.close()
 
 
-def arm_cfg(host: str, **over: object) -> UR3Cfg:
+def arm_cfg(host: str, **over: object) -> UR3Config:
     base = dict(
         host=host, speed=0.1, acceleration=1.2, command_timeout_s=3.0, connect_timeout_s=20.0, call_timeout_s=20.0,
         heartbeat_timeout_s=1.5, state_hz=20.0,
@@ -72,7 +74,7 @@ def arm_cfg(host: str, **over: object) -> UR3Cfg:
         joint_poses={"upright": UPRIGHT_Q},
     )
     base.update(over)
-    return UR3Cfg(**base)
+    return UR3Config(**base)
 
 
 async def until(cond, timeout: float = 20.0) -> bool:
@@ -214,17 +216,17 @@ async def test_no_controller_at_the_address_is_a_clear_error() -> None:
     assert not arm.child_alive()
 
 
-def config_with(arm: UR3Cfg) -> Config:
+def config_with(arm: UR3Config) -> Config:
     cfg = Config()
     cfg.rig.arm = arm
     return cfg
 
 
 async def test_probe(fake: FakeURController) -> None:
-    st = await ur3.probe(config_with(arm_cfg(fake.host)), clock(), timeout=3.0)
+    st = await ur3.probe(arm_cfg(fake.host), clock(), timeout=3.0)
     assert st.connected and st.hint is None and st.latency_s is not None
     assert st.detail == "controller 3.15.7.106331 (CB3)" and st.rate_hz == 125.0
-    st = await ur3.probe(config_with(arm_cfg("127.3.2.1")), clock(), timeout=3.0)
+    st = await ur3.probe(arm_cfg("127.3.2.1"), clock(), timeout=3.0)
     assert not st.connected and "refuses port 30004" in st.hint
 
 
@@ -254,7 +256,7 @@ async def test_probe_times_out_on_a_silent_host() -> None:
         for listener in (silent, full):
             host = listener.getsockname()[0]
             t0 = time.monotonic()
-            st = await ur3.probe(config_with(arm_cfg(host)), clock(), timeout=1.0)
+            st = await ur3.probe(arm_cfg(host), clock(), timeout=1.0)
             assert time.monotonic() - t0 < 1.5
             assert not st.connected and st.hint and f"no answer from {host} within 1.0 s" in st.hint
     finally:
@@ -263,16 +265,14 @@ async def test_probe_times_out_on_a_silent_host() -> None:
 
 
 async def test_probe_without_a_host_contacts_nothing() -> None:
-    cfg = config_with(UR3Cfg())
+    cfg = config_with(UR3Config())
     assert cfg.rig.arm.host is None and cfg.rig.unset_settings() == ["rig.arm.host"]
-    st = await ur3.probe(cfg, clock(), timeout=1.0)
+    st = await ur3.probe(cfg.rig.arm, clock(), timeout=1.0)
     assert not st.connected and "rig.arm.host is not set" in st.hint
     with pytest.raises(DeviceError, match="rig.arm.host is not set"):
-        UR3Arm(UR3Cfg(), clock())
+        UR3Arm(UR3Config(), clock())
 
 
 def test_registry_builds_the_driver() -> None:
-    from squeezelab.rig import _load
-
-    arm = _load("arm", "ur3")(config_with(arm_cfg("127.0.0.1")), clock(), None)
+    arm = registry.spec("arm", "ur3").build(config_with(arm_cfg("127.0.0.1")), clock())
     assert isinstance(arm, UR3Arm) and arm.where == "127.0.0.1" and not arm.child_alive()

@@ -43,8 +43,8 @@ QUICK = [
 
 
 def _operator() -> KeyboardOperator:
-    return KeyboardOperator(load_config(None, sets=["agents.teleop.keyboard_step=0.01",
-                                                    "agents.teleop.keyboard_big_step=0.1"]))
+    cfg = load_config(None, sets=["rig.trigger.driver=keyboard", "rig.trigger.step=0.01", "rig.trigger.big_step=0.1"])
+    return KeyboardOperator(cfg, step=cfg.rig.trigger.step, big_step=cfg.rig.trigger.big_step)
 
 
 def test_keys_nudge_release_and_clip() -> None:

@@ -11,20 +11,21 @@ import h5py
 import numpy as np
 import pytest
 
-from squeezelab.assistant import ConsoleAssistant
 from squeezelab.cli import main
 from squeezelab.clock import VirtualClock
 from squeezelab.config import load_config
-from squeezelab.devices import DeviceError
+from squeezelab.dataset import Dataset
+from squeezelab.devices import DeviceError, Instruction
 from squeezelab.episodes import (
     ACTION, AGENT_ACTION, BOTTLE_PRESSURE, BOTTLE_TIME, COMMAND_WIDTH, IMAGES, PRESSURE, QPOS,
     REQUIRED_ATTRS, TIME, TRIGGER, read_manifest,
 )
 from squeezelab.loop import RunControl
-from squeezelab.protocols.manual import Instruction, ManualProtocol, ManualState, run_manual
+from squeezelab.protocols.manual import ManualProtocol, ManualState
+from squeezelab.session import run_manual
 from squeezelab.rig import build_rig
 from squeezelab.scoring import TrialScore, score_trial
-from squeezelab.sim.hand import HandModel, SimPerson, plug_people
+from squeezelab.sim.hand import HandModel, SimHand
 
 S = ManualState
 
@@ -36,10 +37,11 @@ def _cfg(fill_g: float = 80.0, **sets: object):
 
 
 def _run(cfg, out: Path, people: int = 1, trials: int | None = None):
-    persons: list[SimPerson] = []
+    persons: list[SimHand] = []
 
     def setup(rig) -> None:
-        persons.append(plug_people(rig, cfg.sim.hand))
+        assert isinstance(rig.hand, SimHand)      # the rig's hand driver is who squeezes
+        persons.append(rig.hand)
 
     outcome = asyncio.run(run_manual(cfg, out, people=people, trials=trials, live=False, setup=setup))
     return outcome, persons[0]
@@ -88,8 +90,8 @@ def test_empty_detection_by_pressure(one_person) -> None:
 def test_empty_check_transition() -> None:
     cfg = load_config(None)
     clock = VirtualClock()
-    rig = build_rig(cfg, clock, kinds=("pressure",))
-    proto = ManualProtocol(cfg, rig, _agent(cfg), Path("/nonexistent-never-written"), people=1, trials=None,
+    rig = build_rig(cfg, clock, kinds=("pressure", "hand"))
+    proto = ManualProtocol(cfg, rig, _agent(cfg), Dataset(Path("/nonexistent-never-written")), people=1, trials=None,
                            control=RunControl(), seed=0)
     thr = cfg.protocol.empty_threshold_pa
     for inverted, expected in ((101_325 + thr + 50, S.PROMPT), (101_325 + thr - 50, S.EMPTY),
@@ -99,7 +101,7 @@ def test_empty_check_transition() -> None:
 
 
 def _agent(cfg):
-    from squeezelab.agents.base import make_agent
+    from squeezelab.agents.registry import make_agent
     return make_agent("manual", cfg)
 
 
@@ -112,13 +114,17 @@ def test_trial_cap_and_release(tmp_path: Path) -> None:
 
 
 def test_a_real_person_is_prompted_in_words(tmp_path: Path) -> None:
-    """With a console assistant nobody simulated turns the bottle: it stays upright, reads
-    'empty' at once, and the person only ever saw text prompts."""
-    cfg = _cfg()
+    """With the person driver (``rig.hand.driver = "person"``) nobody simulated turns the
+    bottle: it stays upright, reads 'empty' at once, and the person only ever saw text prompts."""
+    from squeezelab.drivers.person import PersonHand
+
+    cfg = _cfg(**{"rig.hand.driver": "person", "rig.clock": "realtime", "protocol.settle_s": 0.05,
+                  "protocol.equalise_s": 0.05, "protocol.average_s": 0.05})
     asked: list[str] = []
 
     def setup(rig) -> None:
-        rig.assistant = ConsoleAssistant(ask=lambda text: asked.append(text) or "")
+        assert isinstance(rig.hand, PersonHand) and rig.engine is not None      # the bottle is still simulated
+        rig.hand.ask = lambda text: asked.append(text) or ""
 
     outcome = asyncio.run(run_manual(cfg, tmp_path, people=1, live=False, setup=setup))
     assert outcome.status.results == []
@@ -128,9 +134,21 @@ def test_a_real_person_is_prompted_in_words(tmp_path: Path) -> None:
 
 
 def test_instruction_is_text_and_data() -> None:
-    i = Instruction("Squeeze for 10 s", "squeeze", person=2, trial=7, trial_in_bottle=3, duration_s=10.0)
-    assert i == "Squeeze for 10 s" and i.upper() == "SQUEEZE FOR 10 S"
+    """An Instruction is data with a text for a person -- not a string carrying attributes."""
+    i = Instruction(kind="squeeze", text="Squeeze for 10 s", person=2, trial=7, trial_in_bottle=3, duration_s=10.0)
+    assert not isinstance(i, str) and i.text == "Squeeze for 10 s"
     assert (i.kind, i.person, i.trial, i.trial_in_bottle, i.duration_s) == ("squeeze", 2, 7, 3, 10.0)
+
+
+def test_the_simulated_hand_reads_the_instruction_fields() -> None:
+    cfg = load_config(None)
+    rig = build_rig(cfg, VirtualClock(), kinds=("pressure", "hand"))
+    hand = rig.hand
+    assert isinstance(hand, SimHand)
+    asyncio.run(hand.instruct(Instruction(kind="person", text="", person=3)))
+    assert hand.hand.person is not None and hand.hand.person.index == 3
+    asyncio.run(hand.instruct(Instruction(kind="squeeze", text="", person=3, trial_in_bottle=4)))
+    assert hand.hand.trial_in_bottle == 4 and hand.hand.state == "react" and hand.told == ["person", "squeeze"]
 
 
 # ---------------------------------------------------------------------------
@@ -184,6 +202,8 @@ def test_build_rig_kinds() -> None:
     full = build_rig(cfg, VirtualClock())
     assert list(full.devices()) == ["pressure", "scale", "tactile", "camera", "gripper", "arm"]
     assert "trigger" in build_rig(cfg, VirtualClock(), trigger=True).devices()
+    manual = build_rig(cfg, VirtualClock(), kinds=("pressure", "hand"))      # the manual trials' rig
+    assert list(manual.devices()) == ["pressure", "hand"] and isinstance(manual.hand, SimHand) and manual.sim
     with pytest.raises(DeviceError, match="pressure sensor"):
         build_rig(cfg, VirtualClock(), kinds=("scale",))
     with pytest.raises(DeviceError, match="no device kind"):

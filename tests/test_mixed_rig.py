@@ -19,8 +19,11 @@ import pytest
 from fakes.fake_ble import FakeAir, FakeBottle
 from fakes.fake_kern import FakeKernScale
 from fakes.fake_magtouch import LSB, FakeFingertip, counts_for_field
-from squeezelab.agents.base import make_agent
-from squeezelab.config import BlePressureCfg, Config, KernScaleCfg, MagTouchCfg, load_config
+from squeezelab.agents.registry import make_agent
+from squeezelab.config import Config, load_config
+from squeezelab.drivers.ble_bottle_config import BleBottleConfig
+from squeezelab.drivers.kern_scale_config import KernScaleConfig
+from squeezelab.drivers.magtouch_config import MagTouchConfig
 from squeezelab.drivers import ble_bottle
 from squeezelab.drivers import magtouch_calibration as mc
 from squeezelab.episodes import BOTTLE_PRESSURE, list_episodes, read_episode
@@ -64,7 +67,7 @@ async def test_real_kern_scale(tmp_path: Path) -> None:
     weight = Late(lambda: 0.0)
     with FakeKernScale(rate_hz=8.0, weight=weight) as fake:
         cfg = base_cfg()
-        cfg.rig.scale = KernScaleCfg(port=fake.port)
+        cfg.rig.scale = KernScaleConfig(port=fake.port)
 
         def setup(rig: Any) -> None:
             world = rig.engine.world
@@ -88,7 +91,7 @@ async def test_real_ble_bottle(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) 
     monkeypatch.setattr(ble_bottle, "DEFAULT_BACKENDS", ble_bottle.BleakBackends(client, scanner))
     try:
         cfg = base_cfg()
-        cfg.rig.pressure = BlePressureCfg(address=bottle.address, stale_after_s=1.0, scan_timeout_s=2.0)
+        cfg.rig.pressure = BleBottleConfig(address=bottle.address, stale_after_s=1.0, scan_timeout_s=2.0)
 
         def setup(rig: Any) -> None:
             world = rig.engine.world
@@ -117,7 +120,7 @@ async def test_real_magtouch_fingertip(tmp_path: Path) -> None:
     counts = Late(lambda: zero)
     with FakeFingertip(rate_hz=100.0, counts=counts, max_step=None) as fake:
         cfg = base_cfg()
-        cfg.rig.tactile = MagTouchCfg(port=fake.port, calibration=cal, baseline_samples=40, stale_after_s=1.0)
+        cfg.rig.tactile = MagTouchConfig(port=fake.port, calibration=cal, baseline_samples=40, stale_after_s=1.0)
 
         def setup(rig: Any) -> None:
             world = rig.engine.world

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from squeezelab.config import OperatorModelCfg, load_config
+from squeezelab.config import OperatorModelConfig, load_config
 from squeezelab.sim.operator import OperatorModel
 
 DT = 0.01
@@ -42,7 +42,7 @@ class Plant:
         self.flow = 1.6e-3 * max(0.0, self.gauge)
 
 
-def drive(cfg: OperatorModelCfg, seed: int, windows: list[tuple[float, float]], until: float):
+def drive(cfg: OperatorModelConfig, seed: int, windows: list[tuple[float, float]], until: float):
     plant = Plant(windows)
     model = OperatorModel(cfg, np.random.default_rng(seed), flow=lambda: plant.flow, inverted=plant.inverted)
     ts, trig, flow = [], [], []
@@ -61,11 +61,11 @@ WINDOWS = [(1.0, 25.0), (30.0, 54.0), (59.0, 83.0), (88.0, 112.0)]
 
 
 @pytest.fixture
-def cfg() -> OperatorModelCfg:
+def cfg() -> OperatorModelConfig:
     return load_config(None).sim.operator
 
 
-def test_same_seed_same_operator(cfg: OperatorModelCfg) -> None:
+def test_same_seed_same_operator(cfg: OperatorModelConfig) -> None:
     _, _, a, _ = drive(cfg, 7, WINDOWS, 115.0)
     _, _, b, _ = drive(cfg, 7, WINDOWS, 115.0)
     _, _, c, _ = drive(cfg, 8, WINDOWS, 115.0)
@@ -73,7 +73,7 @@ def test_same_seed_same_operator(cfg: OperatorModelCfg) -> None:
     assert not np.allclose(a, c)
 
 
-def test_starts_alternate_zero_high(cfg: OperatorModelCfg) -> None:
+def test_starts_alternate_zero_high(cfg: OperatorModelConfig) -> None:
     model, *_ = drive(cfg, 1, WINDOWS, 115.0)
     assert model.modes == ["zero", "high", "zero", "high"]
     other = cfg.model_copy(update={"first_start": "high"})
@@ -81,7 +81,7 @@ def test_starts_alternate_zero_high(cfg: OperatorModelCfg) -> None:
     assert model.modes == ["high", "zero", "high", "zero"]
 
 
-def test_zero_start_rises_high_start_overshoots_then_both_settle(cfg: OperatorModelCfg) -> None:
+def test_zero_start_rises_high_start_overshoots_then_both_settle(cfg: OperatorModelConfig) -> None:
     model, t, trig, flow = drive(cfg, 3, WINDOWS, 115.0)
     for (a, b), mode in zip(WINDOWS, model.modes):
         start = a + cfg.start_after_s
@@ -98,7 +98,7 @@ def test_zero_start_rises_high_start_overshoots_then_both_settle(cfg: OperatorMo
         assert np.ptp(trig[late]) > 0.0
 
 
-def test_waits_before_starting_and_releases_when_upright(cfg: OperatorModelCfg) -> None:
+def test_waits_before_starting_and_releases_when_upright(cfg: OperatorModelConfig) -> None:
     _, t, trig, _ = drive(cfg, 5, WINDOWS[:1], 40.0)
     a, b = WINDOWS[0]
     waiting = (t >= a) & (t < a + cfg.start_after_s - 3 * cfg.start_jitter_s)
@@ -107,7 +107,7 @@ def test_waits_before_starting_and_releases_when_upright(cfg: OperatorModelCfg) 
     assert trig[(t > b + 1.5) & (t < b + 5)].max() < 0.005      # let go once the bottle is upright
 
 
-def test_sees_the_stream_late_and_noisily(cfg: OperatorModelCfg) -> None:
+def test_sees_the_stream_late_and_noisily(cfg: OperatorModelConfig) -> None:
     """Judged flow = the flow a perception delay ago, times a log-normal error."""
     exact = cfg.model_copy(update={"judge_sd": 0.0, "delay_jitter_s": 0.0, "delay_s": 0.5})
     seen = {"t": 0.0}
@@ -124,7 +124,7 @@ def test_sees_the_stream_late_and_noisily(cfg: OperatorModelCfg) -> None:
     assert np.median(judged) == pytest.approx(1.0, rel=0.05)
 
 
-def test_a_bottle_turned_back_at_once_is_not_a_trial(cfg: OperatorModelCfg) -> None:
+def test_a_bottle_turned_back_at_once_is_not_a_trial(cfg: OperatorModelConfig) -> None:
     # Inverted just long enough to start squeezing (an empty bottle goes back upright): no trial.
     short = (1.0, 1.0 + cfg.start_after_s + cfg.min_trial_s / 2)
     model, t, trig, _ = drive(cfg.model_copy(update={"start_jitter_s": 0.0}), 2, [short] + WINDOWS[1:3], 85.0)

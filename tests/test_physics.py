@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from squeezelab.config import SimConfig
-from squeezelab.sim.engine import Randoms
+from squeezelab.sim.randoms import Randoms
 from squeezelab.sim.physics import BottleWorld, FlowLaw
 
 
@@ -145,7 +145,7 @@ def test_the_stream_reaches_the_scale_late():
         t += 0.01
         w.advance_to(t)
         if t0 is None and w.flow_ml_s > 0.5:
-            t0, pan0 = t, w.pan_g
+            t0 = t
     assert t0 is not None
     # The first liquid of the stream needs sqrt(2 h / g) to fall.
     assert w.fall_s == pytest.approx(math.sqrt(2 * w.b.drop_height_m / 9.81))

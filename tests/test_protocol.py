@@ -6,10 +6,9 @@ import asyncio
 import math
 
 import h5py
-import numpy as np
 import pytest
 
-from squeezelab.agents.base import make_agent
+from squeezelab.agents.registry import make_agent
 from squeezelab.config import load_config
 from squeezelab.episodes import list_episodes, read_episode, read_manifest
 from squeezelab.protocols.collect import State
@@ -27,9 +26,7 @@ def fast_cfg(**sets):
 
 def collect(cfg, agent="pi", out=None, trials=None, bottles=None, setup=None, **kw):
     a = make_agent(agent, cfg, **kw)
-    p_init = cfg.agents.constant.p_init if agent == "constant" else None
-    return asyncio.run(run_collection(cfg, a, out, trials=trials, bottles=bottles, live=False,
-                                      p_init_mode=p_init, setup=setup))
+    return asyncio.run(run_collection(cfg, a, out, trials=trials, bottles=bottles, live=False, setup=setup))
 
 
 def test_one_trial_walks_the_states_in_order(tmp_path):
@@ -75,7 +72,7 @@ def test_empty_bottle_is_detected_placed_and_refilled(tmp_path):
 def test_squeeze_to_p_init_is_recorded_with_negative_time(tmp_path):
     # Force P_init above the rest pressure: the protocol must squeeze at 5 mm/s first.
     cfg = fast_cfg(**{"protocol.p_init_window_pa": [1500.0, 1500.0]})
-    res = collect(cfg, trials=1, out=tmp_path)
+    collect(cfg, trials=1, out=tmp_path)
     ep = read_episode(tmp_path / "episode_0000.hdf5")
     squeeze = ep.time < 0
     assert squeeze.sum() > 3
@@ -115,6 +112,9 @@ def test_timeout_stops_the_trial(tmp_path):
 class NaNAgent:
     name = "nan"
     privileged = False
+    needs = ("gripper",)
+    p_init = "rest"
+    setpoint_offset = math.nan
 
     def reset(self, context):
         self.k = 0
@@ -126,8 +126,7 @@ class NaNAgent:
 
 def test_non_finite_action_ends_the_trial_as_fault_and_the_run_goes_on(tmp_path):
     cfg = fast_cfg()
-    res = asyncio.run(run_collection(cfg, NaNAgent(), tmp_path, trials=2, bottles=None, live=False,
-                                     p_init_mode="rest"))
+    res = asyncio.run(run_collection(cfg, NaNAgent(), tmp_path, trials=2, bottles=None, live=False))
     reasons = [r.stop_reason for r in res.status.results]
     assert reasons == ["fault", "fault"]
     assert "non-finite" in res.status.results[0].detail
@@ -175,7 +174,6 @@ def test_ctrl_c_keeps_the_trial_as_interrupted_and_releases_the_squeeze(tmp_path
     def arm_interrupt(rig):
         holder["rig"] = rig
         world = rig.engine.world
-        control = None
 
         def hook(t):
             # Press Ctrl-C five seconds into the first regulation.
@@ -204,9 +202,11 @@ def test_ctrl_c_keeps_the_trial_as_interrupted_and_releases_the_squeeze(tmp_path
     with h5py.File(tmp_path / "episode_0000.hdf5", "r") as f:
         assert not bool(f.attrs["complete"]) and f.attrs["stop_reason"] == "interrupted"
         assert f["observations/pressure"].shape[0] > 10
-    # The squeeze was released: the gripper went back to the loose grasp.
-    world = holder["rig"].engine.world
-    assert world.gripper.target == pytest.approx(cfg.protocol.grasp_width_mm)
+    # The safe state: the squeeze released, the bottle turned upright and placed, the fingers open.
+    rig = holder["rig"]
+    world = rig.engine.world
+    assert world.orient == 0.0 and rig.arm.pose == "holder"
+    assert world.gripper.target == pytest.approx(cfg.protocol.open_width_mm)
     assert res.status.history[-1] == S.DONE
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 
 import numpy as np
 import pytest
@@ -11,7 +10,7 @@ from squeezelab.clock import VirtualClock
 from squeezelab.config import load_config
 from squeezelab.sim.devices import SimPressure, SimScale, SimTactile
 from squeezelab.sim.engine import SimEngine
-from squeezelab.sim.render import STREAM, Snapshot, WristCameraRenderer
+from squeezelab.sim.render import Snapshot, WristCameraRenderer
 
 
 def snap(**kw) -> Snapshot:

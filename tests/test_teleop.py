@@ -11,7 +11,8 @@ import h5py
 import numpy as np
 import pytest
 
-from squeezelab.agents.base import AGENTS, Observation, TrialContext, make_agent
+from squeezelab.agents.base import Observation, TrialContext
+from squeezelab.agents.registry import AGENTS, make_agent
 from squeezelab.agents.teleop import TeleopAgent
 from squeezelab.clock import VirtualClock
 from squeezelab.cli import main
@@ -20,7 +21,7 @@ from squeezelab.devices import Gripper
 from squeezelab.episodes import COMMAND_WIDTH, TRIGGER, read_episode
 from squeezelab.safety import SafeGripper
 from squeezelab.session import run_collection
-from squeezelab.sim.operator import plug_operator
+from squeezelab.sim.operator import OperatorTrigger
 
 NO_FORCES = np.zeros((4, 3), np.float32)
 
@@ -102,7 +103,7 @@ def test_registry_and_config_defaults() -> None:
     a = make_agent("teleop", cfg)
     assert isinstance(a, TeleopAgent) and a.name == "teleop" and not a.privileged
     assert cfg.agents.teleop.p_init == "rest"       # the operator starts every trial, not the protocol
-    assert cfg.agents.teleop.operator == "model"
+    assert cfg.rig.trigger.driver == "sim-operator" and cfg.rig.trigger.WHO == "model"   # the operator model squeezes
 
 
 # ---------------------------------------------------------------------------
@@ -159,11 +160,12 @@ def test_teleop_collection_with_the_operator_model(tmp_path: Path) -> None:
     models = []
 
     def setup(rig) -> None:
-        models.append(plug_operator(rig, cfg.sim.operator))
+        assert isinstance(rig.trigger, OperatorTrigger)       # the rig's trigger driver is who squeezes
+        models.append(rig.trigger.model)
 
     outcome = asyncio.run(run_collection(
         cfg, agent, tmp_path, trials=2, bottles=None, live=False, agent_attrs={"operator": "model"},
-        p_init_mode=cfg.agents.teleop.p_init, needs_trigger=True, setup=setup))
+        needs_trigger=True, setup=setup))
     results = outcome.status.results
     assert [r.stop_reason for r in results] == ["scale", "scale"]
     assert models[0].modes == ["zero", "high"]
@@ -190,6 +192,22 @@ def test_teleop_collection_with_the_operator_model(tmp_path: Path) -> None:
     assert peaks[0] < 1.3 < 1.5 < peaks[1]
 
 
+PAPER = Path(__file__).resolve().parents[1] / "data" / "rigs" / "paper.toml"
+
+
+def test_the_trigger_driver_is_who_squeezes(tmp_path: Path) -> None:
+    """Nobody on the `sim` trigger: it stays released and the gripper stays at the grasp."""
+    cfg = load_config(None, sets=["rig.trigger.driver=sim", "rig.camera.driver=none", "protocol.max_duration_s=3"])
+    assert cfg.rig.trigger.WHO == "nobody" and not cfg.rig.realtime
+    outcome = asyncio.run(run_collection(cfg, make_agent("teleop", cfg), tmp_path, trials=1, bottles=None, live=False,
+                                         needs_trigger=True))
+    (r,) = outcome.status.results
+    with h5py.File(r.file, "r") as f:
+        assert np.all(f[TRIGGER][...] == 0.0)
+        assert np.allclose(f[COMMAND_WIDTH][...], cfg.grasp_width_mm)
+    assert r.stop_reason == "timeout"
+
+
 def test_cli_rejects_misplaced_options(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     out = str(tmp_path / "x")
     assert main(["collect", "--agent", "pi", "--operator", "model", "--out", out]) == 2
@@ -197,5 +215,9 @@ def test_cli_rejects_misplaced_options(capsys: pytest.CaptureFixture[str], tmp_p
     assert main(["collect", "--agent", "teleop", "--operator", "joystick", "--out", out]) == 2
     assert "unknown operator" in capsys.readouterr().err
     assert main(["collect", "--agent", "teleop", "--out", out, "--set", "rig.trigger.driver=none"]) == 2
-    assert "needs a trigger" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "needs a trigger" in err and err.strip().count("\n") == 0          # one line
+    # --operator picks the simulated trigger's driver; on a real trigger it is a mistake.
+    assert main(["collect", "--agent", "teleop", "--operator", "model", "--config", str(PAPER), "--out", out]) == 2
+    assert "the real 'gello'" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()

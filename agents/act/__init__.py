@@ -6,7 +6,8 @@ fails with a one-line hint (``pip install 'squeezelab[act]'``).
 
 * :class:`~squeezelab.agents.act.policy.ACTAgent` -- the agent ``act``
   (a checkpoint behind ``reset``/``act``);
-* :func:`~squeezelab.agents.act.train.train` -- training (``squeezelab train``);
+* training (``squeezelab train``) is not part of the agent: it lives in
+  :mod:`squeezelab.training.act` and :mod:`squeezelab.training.data`;
 * :class:`~squeezelab.agents.act.model.ACT` -- the model;
   :class:`~squeezelab.agents.act.resnet.ResNet18` -- its backbone.
 
@@ -22,7 +23,6 @@ _LAZY = {
     "ACTAgent": "policy", "TemporalEnsembler": "policy", "SpecMismatch": "policy",
     "ACT": "model", "ModelSpec": "model", "act_loss": "model",
     "ResNet18": "resnet", "FrozenBatchNorm2d": "resnet",
-    "train": "train", "TrainOptions": "train", "TrainError": "train",
     "load_checkpoint": "checkpoint", "save_checkpoint": "checkpoint", "CheckpointError": "checkpoint",
 }
 

@@ -110,14 +110,71 @@ def resolve(path: str | Path) -> Path:
     return path
 
 
+_ZIP_LOCAL = b"PK\x03\x04"
+_PICKLE_PROTOCOLS = tuple(bytes([0x80, v]) for v in range(2, 6))
+
+
+def _not_loadable(p: Path) -> str:
+    """Why ``p`` cannot be a ``torch.save`` file, from its bytes alone ('' when it may be one).
+
+    ``torch.save`` writes a zip archive (``PK\\x03\\x04`` ... end-of-central-directory
+    record); the legacy format is a pickle (``\\x80`` + protocol).  Telling these
+    apart here gives one line of our own instead of PyTorch's unpickler text.
+    """
+    import zipfile
+
+    try:
+        size = p.stat().st_size
+        with open(p, "rb") as f:
+            head = f.read(4)
+    except OSError as e:
+        return f"cannot be read: {e.strerror or type(e).__name__}"
+    if size == 0:
+        return "the file is empty"
+    if head.startswith(_ZIP_LOCAL):
+        try:
+            with zipfile.ZipFile(p) as z:
+                bad = z.testzip() if size < 2**20 else None   # CRC check only where it is cheap
+        except (zipfile.BadZipFile, OSError, EOFError):
+            return f"a truncated or damaged PyTorch file of {size} bytes: was it copied whole?"
+        if bad is not None:
+            return f"a damaged PyTorch file (member {bad} fails its checksum)"
+        return ""
+    if any(head.startswith(v) for v in _PICKLE_PROTOCOLS):
+        return ""
+    try:
+        head.decode("ascii")
+        text = all(32 <= b < 127 or b in (9, 10, 13) for b in head)
+    except UnicodeDecodeError:
+        text = False
+    return "a text file, not a PyTorch file" if text else "not a PyTorch file: unknown format"
+
+
+def _load_failure(e: BaseException) -> str:
+    """The reason torch.load failed, in our words (never PyTorch's message, cut or whole)."""
+    name = type(e).__name__
+    msg = str(e)
+    if "weights_only" in msg or name == "UnpicklingError":
+        return "it holds pickled Python objects, which weights_only=True refuses to load"
+    if isinstance(e, (EOFError,)) or "EOF" in msg or "truncated" in msg.lower():
+        return "the file ends early (truncated)"
+    if "zip" in msg.lower() or "central directory" in msg.lower():
+        return "a damaged PyTorch file"
+    return f"torch.load failed with {name}"
+
+
 def load_checkpoint(path: str | Path) -> Checkpoint:
     """Read and check a checkpoint (``torch.load(weights_only=True)``; nothing is unpickled)."""
     p = resolve(path)
+    if not p.is_file():
+        raise CheckpointError(f"{p}: not a file (a checkpoint is a .pt file or a folder with {BEST})")
+    why = _not_loadable(p)
+    if why:
+        raise CheckpointError(f"{p}: not a squeezelab ACT checkpoint ({why})")
     try:
         payload = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - any unreadable file is one message
-        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise CheckpointError(f"{p}: not a readable checkpoint ({reason[:160]})") from None
+    except Exception as e:  # noqa: BLE001 - any unreadable file is one message of ours
+        raise CheckpointError(f"{p}: not a squeezelab ACT checkpoint ({_load_failure(e)})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{p}: not a squeezelab ACT checkpoint")
     if payload.get("format_version") != FORMAT_VERSION:

@@ -367,7 +367,16 @@ class ACT(nn.Module):
             z = mu + torch.exp(0.5 * logvar) * torch.randn_like(mu) if sample_latent else mu
         else:
             z = state_n.new_zeros(b, self.spec.latent_dim)
-        feat = self.input_proj(self.backbone.features(self.normalise_images(images)))   # (B, D, h, w)
+        return ACTOutput(self.decode(self.normalise_images(images), state_n, z), mu, logvar)
+
+    def decode(self, images_n: torch.Tensor, state_n: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """The policy proper: normalised images (B, 3, h, w), normalised state, latent -> normalised chunk.
+
+        Everything the agent runs at inference goes through here (the exported
+        OpenVINO graph too, :mod:`.ov_runtime`), so there is one definition.
+        """
+        b = state_n.shape[0]
+        feat = self.input_proj(self.backbone.features(images_n))                         # (B, D, h, w)
         h, w = feat.shape[-2:]
         img_tokens = feat.flatten(2).transpose(1, 2)                                      # (B, h*w, D)
         tokens = torch.cat((self.latent_proj(z.to(img_tokens.dtype))[:, None],
@@ -376,7 +385,7 @@ class ACT(nn.Module):
         memory = self.encoder(tokens, pos)
         query_pos = self.query_pos.weight[None].to(memory.dtype).expand(b, -1, -1)
         out = self.decoder(torch.zeros_like(query_pos), memory, query_pos, pos)
-        return ACTOutput(self.action_head(out).float(), mu, logvar)
+        return self.action_head(out).float()
 
     @torch.no_grad()
     def predict(self, images: torch.Tensor, state: torch.Tensor) -> torch.Tensor:

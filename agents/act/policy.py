@@ -15,6 +15,17 @@ batch norms folded into the convolutions they follow (exact, one pass less
 per layer), a fixed thread count, bf16 autocast where the hardware has
 native bf16, and optionally ``torch.compile`` with a fallback to eager mode.
 
+On a CPU the policy runs on OpenVINO when the ``[openvino]`` extra is
+installed (``agents.act.runtime = "auto"``; :mod:`.ov_runtime`): the
+checkpoint is converted once, int8-quantised by default (calibrated on its
+own training frames and checked against fp32), and cached beside the
+checkpoint.  CUDA keeps torch.  :meth:`ACTAgent.episode_attrs` records the
+runtime and precision that ran in every trial file.
+
+``runs_off_loop``: the control loop calls :meth:`ACTAgent.act` from one
+worker thread, so a forward pass never blocks the event loop; ``act`` and
+``reset`` hold a lock, so they are safe from any one thread at a time.
+
 A checkpoint knows the observation it was trained on (camera size, state
 layout, control rate); :meth:`ACTAgent.check_rig` refuses a rig that
 differs, with a one-line :class:`SpecMismatch`.
@@ -25,6 +36,7 @@ from __future__ import annotations
 import copy
 import logging
 import math
+import threading
 import time
 from pathlib import Path
 from typing import Any, ClassVar
@@ -35,7 +47,9 @@ from squeezelab.agents.act._torch import nn, torch
 from squeezelab.agents.act.checkpoint import Checkpoint, load_checkpoint
 from squeezelab.agents.act.model import ACT, ModelSpec
 from squeezelab.agents.act.resnet import BasicBlock, FrozenBatchNorm2d, ResNet18
-from squeezelab.agents.act.runtime import autocast, default_threads, resolve_device, resolve_precision
+from squeezelab.agents.act.runtime import (
+    RuntimeSetupError, autocast, cpu_native_bf16, default_threads, resolve_device, resolve_precision,
+)
 from squeezelab.agents.base import Observation, TrialContext
 from squeezelab.episodes import QPOS_NAMES
 
@@ -142,42 +156,152 @@ def prepare_for_inference(model: ACT, device: torch.device, fold_bn: bool = True
     return m
 
 
+RUNTIMES = ("auto", "torch", "openvino")
+PRECISIONS = ("auto", "fp32", "bf16", "int8")
+
+
+def agent_options(act_cfg: Any) -> dict[str, Any]:
+    """The ``ACTAgent`` keyword arguments that ``agents.act`` sets (runtime, precision, threads, compile).
+
+    ``inference_precision = "auto"`` leaves the choice to the runtime: int8 on
+    OpenVINO, ``precision``'s rule (bf16 where native) on torch.
+    """
+    inf = getattr(act_cfg, "inference_precision", "auto")
+    return {"precision": act_cfg.precision if inf == "auto" and act_cfg.precision != "auto" else inf,
+            "runtime": getattr(act_cfg, "runtime", "auto"), "threads": act_cfg.threads,
+            "compile": act_cfg.compile, "temporal_ensemble_coeff": act_cfg.temporal_ensemble_coeff}
+
+
+def _existing(files: list[str], datasets: list[dict[str, Any]]) -> list[str]:
+    """Training files as recorded (maybe relative), found as given or in the recorded dataset folders."""
+    out = []
+    folders = [Path(d["path"]) for d in datasets if isinstance(d, dict) and d.get("path")]
+    for f in files:
+        p = Path(f)
+        if p.is_file():
+            out.append(str(p))
+            continue
+        for folder in folders:
+            if (folder / p.name).is_file():
+                out.append(str(folder / p.name))
+                break
+    return out
+
+
 class ACTAgent:
-    """``act(observation)`` -> relative gripper move (mm) from a trained ACT checkpoint."""
+    """``act(observation)`` -> relative gripper move (mm) from a trained ACT checkpoint.
+
+    ``runtime``: ``auto`` (OpenVINO on a CPU when installed, else torch with a
+    one-line hint in :attr:`runtime_note`), ``torch`` or ``openvino`` (an
+    error when it is not installed or the device is CUDA).  ``precision``:
+    ``auto``, ``fp32``, ``bf16`` or ``int8`` (OpenVINO only); after
+    construction :attr:`precision` and :attr:`runtime` say what runs.
+    """
 
     name: ClassVar[str] = "act"
     privileged: ClassVar[bool] = False
+    #: the control loop runs act() in a worker thread (a forward pass never blocks the event loop)
+    runs_off_loop: ClassVar[bool] = True
+    #: what the policy sees: the wrist image, the fingertip, the opening (never the pressure)
+    needs: ClassVar[tuple[str, ...]] = ("camera", "tactile", "gripper")
+    p_init: str = "random"
+    setpoint_offset: float = float("nan")
 
     def __init__(self, model: ACT, meta: dict[str, Any], *, path: Path | None = None,
                  temporal_ensemble_coeff: float | None = None, precision: str = "auto",
                  threads: int | None = None, device: str = "cpu", compile: bool = False,
-                 fold_bn: bool = True) -> None:
+                 fold_bn: bool = True, runtime: str = "torch") -> None:
+        if runtime not in RUNTIMES:
+            raise RuntimeSetupError(f"unknown ACT runtime {runtime!r} ({', '.join(RUNTIMES)})")
+        if precision not in PRECISIONS:
+            raise RuntimeSetupError(f"unknown ACT precision {precision!r} ({', '.join(PRECISIONS)})")
         self.meta = meta
         self.path = path
         self.device = resolve_device(device)
-        self.precision = resolve_precision(precision, self.device)
+        self.threads = threads or default_threads()
+        self.runtime_note = ""
+        self.runtime = self._pick_runtime(runtime, precision)
+        if self.runtime == "torch":
+            if precision == "int8":
+                raise RuntimeSetupError("int8 inference runs on OpenVINO only (agents.act.runtime = \"openvino\"; "
+                                        "pip install 'squeezelab[openvino]')")
+            self.precision = resolve_precision(precision, self.device)
+        else:
+            self.precision = precision if precision != "auto" else "int8"
         if self.device.type == "cpu":
-            torch.set_num_threads(threads or default_threads())
-        self.model = prepare_for_inference(model, self.device, fold_bn=fold_bn)
-        self.spec: ModelSpec = self.model.spec
+            torch.set_num_threads(self.threads)
         obs = meta["observation"]
         self.camera_hw = (int(obs["image_height"]), int(obs["image_width"]))
+        ckpt_key = None
+        if self.runtime == "openvino":
+            from squeezelab.agents.act.checkpoint import weights_id
+
+            ckpt_key = weights_id(model.state_dict())        # the cache key: the weights actually loaded
+        self.model = prepare_for_inference(model, self.device, fold_bn=fold_bn)
+        self.spec: ModelSpec = self.model.spec
         self.ensembler = (TemporalEnsembler(temporal_ensemble_coeff, self.spec.chunk_size)
                           if temporal_ensemble_coeff is not None else None)
         self.temporal_ensemble_coeff = temporal_ensemble_coeff
         self._forward = self._eager
         self.compiled = False
-        if compile:
+        self._ov = None
+        self._lock = threading.Lock()
+        if self.runtime == "openvino":
+            self._start_openvino(ckpt_key or "model")
+        elif compile:
             self._try_compile()
         #: wall-clock seconds of each act() call (preprocessing + forward + postprocessing)
         self.latencies: list[float] = []
         self.last_chunk: np.ndarray | None = None
+        if self._ov is None:        # the first pass allocates and picks kernels: not on the first control step
+            self.predict_chunk(np.zeros((*self.camera_hw, 3), np.uint8), np.zeros(self.spec.state_dim, np.float32))
 
     # -- construction --------------------------------------------------------------
     @classmethod
     def from_checkpoint(cls, path: str | Path, **kw: Any) -> "ACTAgent":
         ckpt = load_checkpoint(path)
         return cls(model_from_checkpoint(ckpt), ckpt.meta, path=ckpt.path, **kw)
+
+    def _pick_runtime(self, runtime: str, precision: str) -> str:
+        from squeezelab.agents.act import ov_runtime
+
+        if runtime == "torch":
+            return "torch"
+        if self.device.type != "cpu":
+            if runtime == "openvino":
+                raise RuntimeSetupError("agents.act.runtime = \"openvino\" is for CPUs; CUDA runs on torch")
+            return "torch"
+        if ov_runtime.available():
+            return "openvino"
+        if runtime == "openvino" or precision == "int8":
+            raise RuntimeSetupError(ov_runtime.HINT)
+        self.runtime_note = f"{ov_runtime.HINT}; running on torch"
+        log.warning("%s", self.runtime_note)
+        return "torch"
+
+    def _start_openvino(self, key: str) -> None:
+        from squeezelab.agents.act import ov_runtime
+
+        def reference(image: np.ndarray, state: np.ndarray) -> np.ndarray:
+            x = torch.from_numpy(np.ascontiguousarray(image))[None]
+            s = torch.from_numpy(np.asarray(state, np.float32).reshape(1, -1))
+            with torch.inference_mode():
+                return self.model.predict(x, s)[0].float().numpy()
+
+        meta = self.meta
+        datasets = meta.get("datasets", [])
+        try:
+            self._ov = ov_runtime.OpenVINOPolicy(
+                self.model, camera_hw=self.camera_hw, precision=self.precision, threads=self.threads, key=key,
+                cache_root=(self.path.parent / ov_runtime.CACHE_DIR) if self.path else None,
+                train_files=_existing(list(meta.get("train_trials", [])), datasets),
+                heldout_files=_existing(list(meta.get("val_trials", [])), datasets),
+                native_bf16=cpu_native_bf16(), reference=reference)
+        except ov_runtime.OpenVINOError as e:
+            raise RuntimeSetupError(str(e)) from None
+        self.precision = self._ov.precision
+        if self._ov.note:
+            self.runtime_note = self._ov.note
 
     @property
     def checkpoint_id(self) -> str:
@@ -186,6 +310,26 @@ class ACTAgent:
     @property
     def trained_on(self) -> str:
         return str(self.meta.get("trained_on", "?"))
+
+    def describe(self) -> str:
+        """One phrase: runtime and precision, e.g. ``OpenVINO 2026.5.0 int8`` or ``torch bf16``."""
+        if self._ov is not None:
+            return self._ov.describe()
+        return f"torch {self.precision}" + (" (torch.compile)" if self.compiled else "")
+
+    def episode_attrs(self) -> dict[str, Any]:
+        """The attributes every trial file of a rollout carries (scoring groups on ``trained_on``)."""
+        return {
+            "checkpoint_id": self.checkpoint_id,
+            "checkpoint_path": str(self.path.resolve()) if self.path else "",
+            "trained_on": self.trained_on,
+            "trained_datasets": ",".join(self.meta.get("dataset_ids", [])),
+            "temporal_ensemble_coeff": "none" if self.temporal_ensemble_coeff is None
+            else float(self.temporal_ensemble_coeff),
+            "policy_runtime": self.runtime,
+            "policy_precision": self.precision,
+            "policy_runtime_detail": self.describe(),
+        }
 
     # -- the observation spec ------------------------------------------------------
     def check_rig(self, cfg: Any) -> None:
@@ -209,17 +353,19 @@ class ACTAgent:
 
     # -- the Agent interface -------------------------------------------------------
     def reset(self, context: TrialContext) -> None:
-        if self.ensembler is not None:
-            self.ensembler.reset()
-        self.last_chunk = None
+        with self._lock:
+            if self.ensembler is not None:
+                self.ensembler.reset()
+            self.last_chunk = None
 
     def act(self, obs: Observation) -> float:
-        t0 = time.perf_counter()
-        chunk = self.predict_chunk(obs.image, obs.state)
-        action = self.ensembler.update(chunk) if self.ensembler is not None else chunk[0]
-        self.last_chunk = chunk
-        self.latencies.append(time.perf_counter() - t0)
-        return float(action[0])
+        with self._lock:
+            t0 = time.perf_counter()
+            chunk = self.predict_chunk(obs.image, obs.state)
+            action = self.ensembler.update(chunk) if self.ensembler is not None else chunk[0]
+            self.last_chunk = chunk
+            self.latencies.append(time.perf_counter() - t0)
+            return float(action[0])
 
     # -- inference ---------------------------------------------------------------------
     def predict_chunk(self, image: np.ndarray | None, state: np.ndarray) -> np.ndarray:
@@ -229,6 +375,8 @@ class ACTAgent:
         if image.shape != (*self.camera_hw, 3) or image.dtype != np.uint8:
             raise ValueError(f"expected a {self.camera_hw[0]}x{self.camera_hw[1]} uint8 RGB image, got "
                              f"{image.dtype} {image.shape}")
+        if self._ov is not None:
+            return self._ov.predict(image, state)
         x = torch.from_numpy(np.ascontiguousarray(image))[None].to(self.device)
         s = torch.from_numpy(np.asarray(state, dtype=np.float32).reshape(1, -1)).to(self.device)
         with torch.inference_mode(), autocast(self.device, self.precision):

@@ -22,7 +22,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Iterable
 
-from squeezelab.agents.act._torch import nn, torch
+from squeezelab.agents.act._torch import F, nn, torch
 
 #: Stages of ResNet18: (name, output channels, stride of the first block).
 STAGES: tuple[tuple[str, int, int], ...] = (("layer1", 64, 1), ("layer2", 128, 2), ("layer3", 256, 2),
@@ -67,6 +67,26 @@ class FrozenBatchNorm2d(nn.Module):
         return f"{self.weight.shape[0]}, eps={self.eps}"
 
 
+def conv_bn(conv: nn.Conv2d, bn: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``bn(conv(x))``; with a frozen batch norm, as one convolution with scaled weights.
+
+    A frozen batch norm is a fixed per-channel affine map, so
+    ``bn(conv(x, W)) == conv(x, W * scale) + shift`` exactly (up to rounding);
+    the gradient reaching ``W`` is the same.  Computing it that way saves a
+    full pass over the activation in the forward and in the backward pass --
+    about a fifth of the backbone's training step at 340x480.  A layer with a
+    forward hook or pre-hook (:func:`calibrate_frozen_bn` watches its input)
+    runs unfused, and so does anything that is not a frozen batch norm (``Identity``
+    after :func:`~squeezelab.agents.act.policy.fold_batch_norms`).
+    """
+    if not isinstance(bn, FrozenBatchNorm2d) or bn._forward_pre_hooks or bn._forward_hooks:
+        return bn(conv(x))
+    scale, shift = bn.scale_shift()
+    w = conv.weight * scale.view(-1, 1, 1, 1).to(conv.weight.dtype)
+    b = shift if conv.bias is None else conv.bias * scale + shift
+    return F.conv2d(x, w, b.to(w.dtype), conv.stride, conv.padding, conv.dilation, conv.groups)
+
+
 def _conv3x3(cin: int, cout: int, stride: int = 1) -> nn.Conv2d:
     return nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False)
 
@@ -87,9 +107,15 @@ class BasicBlock(nn.Module):
                                             FrozenBatchNorm2d(cout))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        identity = x if self.downsample is None else self.downsample(x)
-        out = self.relu(self.bn1(self.conv1(x)))
-        out = self.bn2(self.conv2(out))
+        ds = self.downsample
+        if ds is None:
+            identity = x
+        elif len(ds) == 2:
+            identity = conv_bn(ds[0], ds[1], x)
+        else:
+            identity = ds(x)
+        out = self.relu(conv_bn(self.conv1, self.bn1, x))
+        out = conv_bn(self.conv2, self.bn2, out)
         return self.relu(out + identity)
 
 
@@ -124,7 +150,7 @@ class ResNet18(nn.Module):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
-        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
+        x = self.maxpool(self.relu(conv_bn(self.conv1, self.bn1, x)))
         x = self.layer1(x)
         x = self.layer2(x)
         x = self.layer3(x)

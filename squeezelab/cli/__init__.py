@@ -37,7 +37,7 @@ def _register() -> None:
     from squeezelab.cli import collect, config_cmd, sim_cmd  # noqa: F401
     import importlib
 
-    for optional in ("score", "train", "devices", "teleop", "reproduce", "trigger"):
+    for optional in ("score", "train", "devices", "teleop", "reproduce", "trigger", "export"):
         try:
             importlib.import_module(f"squeezelab.cli.{optional}")
         except ModuleNotFoundError as e:
@@ -47,6 +47,7 @@ def _register() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     from squeezelab.config import ConfigError
+    from squeezelab.dataset import DatasetBusy, DatasetWriteError
     from squeezelab.devices import DeviceError
     from squeezelab.episodes import EpisodeError
 
@@ -60,6 +61,12 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         err_console.print(f"[red]config error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
         return 2
+    except DatasetBusy as e:
+        err_console.print(f"[red]dataset busy:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
+        return 2
+    except DatasetWriteError as e:
+        err_console.print(f"[red]write error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
+        return 1
     except DeviceError as e:
         err_console.print(f"[red]device error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
         if e.hint:

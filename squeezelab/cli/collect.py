@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import asyncio
-import functools
 import math
 import sys
 from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import Optional
 
 import numpy as np
 import typer
@@ -42,14 +41,16 @@ def collect(
         None, "--people", min=1, help="--agent manual: people, each with a full bottle squeezed until empty (default 5)"),
     set_: list[str] = typer.Option([], "--set", help="override a config value: section.key=value (repeatable)"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no live display"),
+    view: Optional[str] = typer.Option(
+        None, "--view", help="live view in rerun: rerun (spawn a viewer) | rrd:FILE | connect:URL (extra [view])"),
 ) -> int:
     """Collect demonstrations: grasp, invert, squeeze to P_init, regulate at 15 Hz, stop at 25 g or W_min.
 
     --agent teleop: the Gello trigger drives the gripper (on the simulated rig the operator
     model squeezes it, or you with --operator keyboard).  --agent manual: people squeeze the
     bottle by hand, 10 s trials until each person's bottle is empty; only the pressure is recorded."""
-    from squeezelab.agents.base import AGENTS, make_agent
-    from squeezelab.display import summary_table
+    from squeezelab.agents.registry import AGENTS, make_agent
+    from squeezelab.display import report_outcome, summary_table
     from squeezelab.session import run_collection
 
     if agent not in AGENTS:
@@ -70,87 +71,85 @@ def collect(
         raise typer.BadParameter("manual trials run each person's bottle until it is empty: give --people",
                                  param_hint="--bottles")
     cfg = config_with_flags(config, seed, realtime, set_)
+    if operator is not None:
+        cfg = config_with_flags(config, seed, realtime, set_, extra=_operator_override(cfg, operator))
     if agent == "manual":
+        if view is not None:
+            raise typer.BadParameter("not for --agent manual (no gripper, no camera)", param_hint="--view")
         return _collect_manual(cfg, out, people=people, trials=trials, quiet=quiet)
     if trials is None and bottles is None:
         trials = 10
+    from squeezelab.cli.export import open_view_option
+
+    observer = open_view_option(view)       # before anything that needs closing
     a = make_agent(agent, cfg, speed=speed)
-    p_init_mode = cfg.agents.constant.p_init if agent == "constant" else None
     attrs: dict = {"speed_mm_s": a.speed} if agent == "constant" else {}
-    setup: Callable[[Any], Any] | None = None
-    keyboard = None
     live = not quiet
     if agent == "teleop":
-        p_init_mode = cfg.agents.teleop.p_init
-        op = _teleop_operator(cfg, operator)
-        attrs["operator"] = op
-        if op == "keyboard":
-            # A person at the keyboard squeezes in real time, watching the keyboard's own live view.
-            cfg = config_with_flags(config, seed, True, set_)
-            from squeezelab.sim.keyboard import KeyboardOperator
-
-            keyboard = KeyboardOperator(cfg, console)
-            setup = keyboard.attach
-            live = False
-        elif op == "model":
-            from squeezelab.sim.operator import plug_operator
-
-            # The simulated operator squeezes the simulated trigger.
-            setup = functools.partial(plug_operator, cfg=cfg.sim.operator)
+        trigger = _teleop_trigger(cfg)
+        attrs["operator"] = cfg.rig.trigger.WHO
+        # A driver that draws its own view (the keyboard) replaces the live display.
+        live = live and not trigger.terminal
     try:
         outcome = asyncio.run(run_collection(
             cfg, a, out, trials=trials, bottles=bottles, console=console, live=live,
-            agent_attrs=attrs, p_init_mode=p_init_mode, needs_trigger=agent == "teleop", setup=setup,
+            agent_attrs=attrs, needs_trigger=agent == "teleop",
+            observer=observer,
         ))
     finally:
-        if keyboard is not None:
-            keyboard.close()
+        if observer is not None:
+            observer.close()
     results = outcome.status.results
     console.print(summary_table(results, title=f"{agent}: {len(results)} trial(s) in {out}"))
     sig = np.array([r.sigma_pa for r in results if r.complete and math.isfinite(r.sigma_pa)])
     if len(sig):
         console.print(f"σ over complete trials: {sig.mean():.1f} ± {sig.std(ddof=1) if len(sig) > 1 else 0:.1f} Pa "
                       f"(n = {len(sig)}); simulated {outcome.sim_seconds:.0f} s; overruns {outcome.overruns}")
-    if outcome.interrupted:
-        console.print("[yellow]interrupted: the trial in progress was kept with complete = False[/]")
-    return 0
+    raise typer.Exit(report_outcome(console, outcome))
 
 
-OPERATORS = ("model", "keyboard")
+#: ``--operator``: a shortcut for the simulated trigger's driver (who squeezes it).
+OPERATORS = {"model": "sim-operator", "keyboard": "keyboard"}
 
 
-def _teleop_operator(cfg, operator: Optional[str]) -> str:
-    """Who squeezes the trigger: ``model`` / ``keyboard`` on the simulated trigger, ``person`` on a real one."""
-    driver = cfg.rig.trigger.driver
-    if driver == "none":
-        raise typer.BadParameter("--agent teleop needs a trigger, but rig.trigger.driver = 'none'", param_hint="--agent")
-    if driver != "sim":
-        if operator is not None:
-            raise typer.BadParameter(
-                f"--operator drives the simulated trigger; this rig's trigger is the real {driver!r} (you squeeze it)",
-                param_hint="--operator")
-        return "person"
-    op = operator or cfg.agents.teleop.operator
-    if op == "keyboard" and not (sys.stdin.isatty() and sys.stdout.isatty()):
-        raise typer.BadParameter("--operator keyboard needs a terminal (stdin and stdout are not a TTY)",
+def _operator_override(cfg, operator: str) -> dict:
+    """``--operator NAME`` as the config override it stands for (``rig.trigger.driver``)."""
+    from squeezelab import registry
+
+    if registry.spec_of(cfg.rig.trigger).real:
+        raise typer.BadParameter(
+            f"--operator drives the simulated trigger; this rig's trigger is the real {cfg.rig.trigger.driver!r} "
+            f"(you squeeze it)", param_hint="--operator")
+    return {"rig.trigger.driver": OPERATORS[operator]}
+
+
+def _teleop_trigger(cfg):
+    """The trigger's driver, checked for teleoperation: one is configured, and a terminal for one that needs it."""
+    from squeezelab import registry
+
+    spec = registry.spec_of(cfg.rig.trigger)
+    if not spec.used:
+        raise ConfigError(f"--agent teleop needs a trigger, but rig.trigger.driver = {spec.name!r} in {cfg.source}")
+    if spec.terminal and not (sys.stdin.isatty() and sys.stdout.isatty()):
+        raise typer.BadParameter(f"the {spec.name!r} trigger needs a terminal (stdin and stdout are not a TTY)",
                                  param_hint="--operator")
-    return op
+    return spec
 
 
 def _collect_manual(cfg, out: Path, *, people: Optional[int], trials: Optional[int], quiet: bool) -> int:
     """``--agent manual``: each person squeezes a full bottle by hand in 10 s trials until it is empty."""
-    from squeezelab.display import summary_table
-    from squeezelab.protocols.manual import run_manual
+    from squeezelab import registry
+    from squeezelab.display import report_outcome, summary_table
+    from squeezelab.session import run_manual
 
     n_people = people if people is not None else cfg.agents.manual.people
-    setup = None
-    if cfg.rig.pressure.driver == "sim":
-        from squeezelab.sim.hand import plug_people
-
-        # Simulated people squeeze the simulated bottle; a real bottle is squeezed by real people.
-        setup = functools.partial(plug_people, cfg=cfg.sim.hand)
-    outcome = asyncio.run(run_manual(cfg, out, people=n_people, trials=trials, console=console, live=not quiet,
-                                     setup=setup))
+    # Who squeezes is the rig's hand: simulated people on the simulated rig, the person at the terminal on the real one.
+    hand = registry.spec_of(cfg.rig.hand)
+    if hand.terminal and not sys.stdin.isatty():
+        raise typer.BadParameter(f"the {hand.name!r} hand prompts a person on this terminal (stdin is not a TTY)",
+                                 param_hint="--agent")
+    outcome = asyncio.run(run_manual(cfg, out, people=n_people, trials=trials, console=console,
+                                     live=not quiet and not hand.terminal))
     results = outcome.status.results
     console.print(summary_table(results, title=f"manual: {len(results)} trial(s) from {n_people} people in {out}"))
     console.print(manual_table(results))
@@ -159,9 +158,7 @@ def _collect_manual(cfg, out: Path, *, people: Optional[int], trials: Optional[i
         console.print(f"σ over complete trials: {sig.mean():.0f} ± {sig.std(ddof=1) if len(sig) > 1 else 0:.0f} Pa "
                       f"(n = {len(sig)}, best {sig.min():.0f}, worst {sig.max():.0f}, "
                       f"{int((sig > 1000).sum())} above 1000 Pa); simulated {outcome.sim_seconds:.0f} s")
-    if outcome.interrupted:
-        console.print("[yellow]interrupted: the trial in progress was kept with complete = False[/]")
-    return 0
+    raise typer.Exit(report_outcome(console, outcome))
 
 
 def manual_table(results):

@@ -1,7 +1,7 @@
 """``squeezelab devices [--config FILE]``: is every device of the rig there, and how is it doing?
 
-One row per device of the rig (pressure, scale, tactile, camera, gripper, arm,
-trigger): its driver, where it is (port, address, host), whether it answered,
+One row per kind of device of the rig (:data:`squeezelab.registry.KINDS`:
+pressure, scale, tactile, camera, gripper, arm, trigger, hand): its driver, where it is (port, address, host), whether it answered,
 its sample rate, the age of its last sample, dropped inputs, and -- when it
 failed -- a one-line hint (no such port; permission denied -> dialout group;
 no Bluetooth adapter / BlueZ missing; libusb missing; host unreachable;
@@ -21,12 +21,13 @@ A bad config exits with 2, as every command.
 The probe contract
 ==================
 
-Every driver module named in :data:`squeezelab.rig.DRIVERS` exposes::
+Every real driver registers its probe with its config
+(:func:`squeezelab.registry.register_driver`, ``probe="module:function"``)::
 
-    async def probe(cfg: Config, clock: Clock, timeout: float) -> DeviceStatus
+    async def probe(section, clock: Clock, timeout: float) -> DeviceStatus
 
-* ``cfg`` is the whole effective :class:`~squeezelab.config.Config`; the
-  driver reads its own section (``cfg.rig.<kind>``).  ``clock`` is a
+* ``section`` is the driver's own settings (``cfg.rig.<kind>``, already of
+  the driver's config class).  ``clock`` is a
   :class:`~squeezelab.clock.RealtimeClock` shared by all probes.
 * It connects, waits for a few samples (or one answer), fills a
   :class:`~squeezelab.devices.DeviceStatus` -- ``kind``, ``driver``,
@@ -47,15 +48,14 @@ Every driver module named in :data:`squeezelab.rig.DRIVERS` exposes::
   :class:`~squeezelab.devices.MissingExtra`): the row then says which extra
   to install.
 
-A driver module that does not exist yet shows as "not implemented"; one
-without ``probe`` as "no probe".  Neither stops the other rows.
+A driver whose module does not exist yet shows as "not implemented"; one
+registered without a probe as "no probe".  Neither stops the other rows.
 """
 
 from __future__ import annotations
 
 import asyncio
 import errno
-import importlib
 import json
 import socket
 from dataclasses import asdict, dataclass
@@ -68,9 +68,10 @@ from rich.table import Table
 
 from squeezelab.cli import app, console
 from squeezelab.clock import Clock, RealtimeClock, VirtualClock
+from squeezelab import registry
 from squeezelab.config import Config, load_config
 from squeezelab.devices import DeviceError, DeviceStatus
-from squeezelab.rig import DRIVERS, KINDS
+from squeezelab.registry import KINDS
 
 #: Seconds each real probe gets (``--timeout``), and the extra grace before the command gives up on it.
 PROBE_TIMEOUT_S = 3.0
@@ -140,29 +141,27 @@ def _failed(kind: str, driver: str, where: str, state: str, detail: str, hint: s
     return Row(DeviceStatus(kind=kind, driver=driver, where=where, detail=detail, hint=hint), state)
 
 
-def _load_probe(kind: str, driver: str, where: str) -> Callable[..., Awaitable[DeviceStatus]] | Row:
-    """The driver module's ``probe``, or the row that says why there is none."""
+def _load_probe(spec: registry.DriverSpec, where: str) -> Callable[..., Awaitable[DeviceStatus]] | Row:
+    """The driver's registered ``probe``, or the row that says why there is none."""
+    kind, driver = spec.kind, spec.name
+    if spec.probe is None:
+        return _failed(kind, driver, where, "no probe", f"the {driver!r} driver registers no probe",
+                       "the driver needs a probe() (contract: squeezelab/cli/devices.py)")
+    module, attr = spec.probe.split(":")
     try:
-        target, extra = DRIVERS[(kind, driver)]
-    except KeyError:
-        return _failed(kind, driver, where, "error", f"no driver {driver!r} for the {kind}", "check the config")
-    module = target.split(":")[0]
-    try:
-        mod = importlib.import_module(module)
+        probe = spec.load(spec.probe)
+    except DeviceError as e:        # MissingExtra: the SDK is not installed
+        return _failed(kind, driver, where, "absent", str(e), e.hint)
     except ModuleNotFoundError as e:
         if e.name == module:
             return _failed(kind, driver, where, "not implemented", f"{module} does not exist yet",
                            "this driver is not written yet: use driver = 'sim' for now")
-        if e.name and not e.name.startswith("squeezelab") and extra:
-            return _failed(kind, driver, where, "absent", f"needs the Python module {e.name!r}",
-                           f"pip install 'squeezelab[{extra}]'")
         return _failed(kind, driver, where, "error", f"importing {module}: {e}", hint_for(e))
+    except AttributeError:
+        return _failed(kind, driver, where, "no probe", f"{module} has no {attr}()",
+                       "the driver needs a probe() (contract: squeezelab/cli/devices.py)")
     except Exception as e:  # noqa: BLE001 - an SDK that fails to load (libusb missing, ...)
         return _failed(kind, driver, where, "error", f"importing {module}: {type(e).__name__}: {e}", hint_for(e))
-    probe = getattr(mod, "probe", None)
-    if probe is None:
-        return _failed(kind, driver, where, "no probe", f"{module} has no probe()",
-                       "the driver needs a probe() (contract: squeezelab/cli/devices.py)")
     return probe
 
 
@@ -174,11 +173,11 @@ async def probe_real(kind: str, cfg: Config, clock: Clock, timeout: float) -> Ro
     if unset:       # a placeholder is never probed: it could be somebody else's machine
         return _failed(kind, driver, where, "not set", f"{', '.join(unset)} not set",
                        f"{' and '.join(unset)} {'is' if len(unset) == 1 else 'are'} not set in {cfg.source}: fill it in")
-    probe = _load_probe(kind, driver, where)
+    probe = _load_probe(registry.spec_of(section), where)
     if isinstance(probe, Row):
         return probe
     try:
-        status = await asyncio.wait_for(probe(cfg, clock, timeout), timeout + GRACE_S)
+        status = await asyncio.wait_for(probe(section, clock, timeout), timeout + GRACE_S)
     except asyncio.TimeoutError:
         return _failed(kind, driver, where, "no answer", f"the probe did not return within {timeout + GRACE_S:.0f} s",
                        "check the cable, the power and the address in the config")
@@ -197,25 +196,23 @@ async def probe_real(kind: str, cfg: Config, clock: Clock, timeout: float) -> Ro
 
 
 def _all_sim(cfg: Config) -> Config:
-    """The config with every real device replaced by its simulated twin (to build a sim rig)."""
-    from squeezelab import config as c
-
-    sim = {"pressure": c.SimPressureCfg, "scale": c.SimScaleCfg, "tactile": c.SimTactileCfg,
-           "camera": c.SimCameraCfg, "gripper": c.SimGripperCfg, "arm": c.SimArmCfg, "trigger": c.SimTriggerCfg}
+    """The config with every real device replaced by its kind's default (simulated) driver,
+    to build a simulated rig."""
     out = cfg.model_copy(deep=True)
-    for kind in KINDS:
-        if getattr(out.rig, kind).driver not in ("sim", "none"):
-            setattr(out.rig, kind, sim[kind]())
+    for kind, spec in cfg.rig.specs().items():
+        if spec.real or spec.terminal:
+            setattr(out.rig, kind, registry.default_driver(kind).config())
     return out
 
 
 async def probe_sim(cfg: Config, kinds: list[str], seconds: float = SIM_SECONDS) -> list[Row]:
-    """Build the simulated rig, run it for ``seconds`` of simulated time, report the ``kinds`` asked for."""
+    """Build the simulated devices ``kinds`` (with a simulated bottle), run them for ``seconds``
+    of simulated time, report them."""
     from squeezelab.rig import build_rig
 
     clock = VirtualClock()
     try:
-        rig = build_rig(_all_sim(cfg), clock, trigger=True)
+        rig = build_rig(_all_sim(cfg), clock, kinds=("pressure", *kinds))
         await rig.connect()
     except Exception as e:  # noqa: BLE001
         return [_failed(k, "sim", "simulated", "error", f"the simulated rig failed: {e}", hint_for(e)) for k in kinds]
@@ -240,10 +237,11 @@ async def probe_sim(cfg: Config, kinds: list[str], seconds: float = SIM_SECONDS)
 
 async def probe_rig(cfg: Config, timeout: float = PROBE_TIMEOUT_S) -> list[Row]:
     """One row per device kind, in the rig's order; every device probed in parallel."""
-    drivers = cfg.rig.drivers()
+    specs = cfg.rig.specs()
     clock = RealtimeClock(switch_interval_s=None)
-    sim_kinds = [k for k in KINDS if drivers[k] == "sim"]
-    real_kinds = [k for k in KINDS if drivers[k] not in ("sim", "none")]
+    # A driver that needs the terminal (a person at the keyboard) is asked whether it has one, never started.
+    sim_kinds = [k for k, s in specs.items() if s.simulated and not s.terminal]
+    real_kinds = [k for k, s in specs.items() if s.real or (s.used and s.terminal)]
     jobs: list[Awaitable[Any]] = [probe_real(k, cfg, clock, timeout) for k in real_kinds]
     if sim_kinds:
         jobs.append(probe_sim(cfg, sim_kinds))
@@ -252,9 +250,9 @@ async def probe_rig(cfg: Config, timeout: float = PROBE_TIMEOUT_S) -> list[Row]:
     for r in results:
         for row in (r if isinstance(r, list) else [r]):
             by_kind[row.status.kind] = row
-    for k in KINDS:
-        if drivers[k] == "none":
-            by_kind[k] = Row(DeviceStatus(kind=k, driver="none", detail="not used"), "not used")
+    for k, s in specs.items():
+        if not s.used:
+            by_kind[k] = Row(DeviceStatus(kind=k, driver=s.name, detail="not used"), "not used")
     return [by_kind[k] for k in KINDS]
 
 

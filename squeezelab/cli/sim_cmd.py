@@ -7,6 +7,7 @@ from typing import Optional
 
 import typer
 
+from squeezelab import paper
 from squeezelab.cli import console, sim_app
 
 
@@ -14,8 +15,8 @@ from squeezelab.cli import console, sim_app
 def calibrate(
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="rig config (TOML); default: the simulated rig"),
     seed: int = typer.Option(0, "--seed"),
-    trials: int = typer.Option(42, "--trials", help="PI trials (the paper: 42 from 5 bottles)"),
-    bottles: int = typer.Option(5, "--bottles"),
+    trials: int = typer.Option(paper.DATASETS[paper.PI].n, "--trials", help="PI trials (the paper: 42 from 5 bottles)"),
+    bottles: int = typer.Option(paper.TRAIN_BOTTLES, "--bottles"),
     out: Optional[Path] = typer.Option(None, "--out", help="keep the trial files here (default: a temporary folder)"),
     set_: list[str] = typer.Option([], "--set", help="override a config value: section.key=value"),
 ) -> int:

@@ -44,7 +44,8 @@ def _fail(message: str, code: int) -> typer.Exit:
 def _import_act() -> Any:
     """The ACT package's torch modules, or a one-line hint and exit 1 when torch is missing."""
     try:
-        from squeezelab.agents.act import policy, train as train_mod  # noqa: F401
+        from squeezelab.agents.act import policy  # noqa: F401
+        from squeezelab.training import act as train_mod
     except ModuleNotFoundError as e:
         if e.name == "torch":
             raise _fail(str(e), 1) from None
@@ -93,7 +94,7 @@ def train(
         raise ConfigError(f"command line: {'.'.join(map(str, first['loc'])) or 'agents.act'}: {first['msg']}") from None
     mod = _import_act()
     from squeezelab.agents.act.checkpoint import CheckpointError
-    from squeezelab.agents.act.data import DatasetError
+    from squeezelab.training.data import DatasetError
     from squeezelab.agents.act.runtime import RuntimeSetupError
 
     opts = mod.TrainOptions(datasets=list(datasets), out=out, cfg=act_cfg, device=device, resume=resume,
@@ -127,6 +128,8 @@ def eval_cmd(
     device: str = typer.Option("cpu", "--device", help="cpu | cuda"),
     set_: list[str] = typer.Option([], "--set", help="override a config value: section.key=value (repeatable)"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no live display"),
+    view: Optional[str] = typer.Option(
+        None, "--view", help="live view in rerun: rerun (spawn a viewer) | rrd:FILE | connect:URL (extra [view])"),
 ) -> int:
     """Run the collection protocol with a trained ACT policy: one forward pass per control step."""
     from squeezelab.cli.collect import config_with_flags
@@ -140,29 +143,33 @@ def eval_cmd(
         trials = 10
     _import_act()
     from squeezelab.agents.act.checkpoint import CheckpointError
-    from squeezelab.agents.act.policy import ACTAgent, SpecMismatch
+    from squeezelab.agents.act.policy import ACTAgent, SpecMismatch, agent_options
     from squeezelab.agents.act.runtime import RuntimeSetupError
 
     a = cfg.agents.act
     coeff = temporal_ensemble if temporal_ensemble is not None else a.temporal_ensemble_coeff
     try:
-        agent = ACTAgent.from_checkpoint(checkpoint, temporal_ensemble_coeff=coeff, precision=a.precision,
-                                         threads=a.threads, device=device, compile=a.compile)
+        agent = ACTAgent.from_checkpoint(checkpoint, **{**agent_options(a), "temporal_ensemble_coeff": coeff},
+                                         device=device)
         agent.check_rig(cfg)
     except (CheckpointError, SpecMismatch, RuntimeSetupError) as e:
         raise _fail(str(e), 2) from None
-    attrs = {
-        "checkpoint_id": agent.checkpoint_id, "checkpoint_path": str(agent.path.resolve()) if agent.path else "",
-        "trained_on": agent.trained_on, "trained_datasets": ",".join(agent.meta.get("dataset_ids", [])),
-        "temporal_ensemble_coeff": "none" if coeff is None else float(coeff),
-        "policy_precision": agent.precision,
-    }
+    if agent.runtime_note:
+        err_console.print(f"[yellow]note:[/] {escape(agent.runtime_note)}", highlight=False, soft_wrap=True)
+    attrs = agent.episode_attrs()     # checkpoint, trained_on, runtime and precision: in every trial file
     console.print(f"ACT {agent.checkpoint_id} (trained on {agent.trained_on!r}, step {agent.meta.get('step')}) "
-                  f"from {agent.path}; {agent.precision}, "
+                  f"from {agent.path}; {agent.describe()}, "
                   + ("first action of each chunk" if coeff is None else f"temporal ensembling {coeff:g}"),
                   highlight=False)
-    outcome = asyncio.run(run_collection(cfg, agent, out, trials=trials, bottles=bottles, console=console,
-                                         live=not quiet, agent_attrs=attrs))
+    from squeezelab.cli.export import open_view_option
+
+    observer = open_view_option(view)
+    try:
+        outcome = asyncio.run(run_collection(cfg, agent, out, trials=trials, bottles=bottles, console=console,
+                                             live=not quiet, agent_attrs=attrs, observer=observer))
+    finally:
+        if observer is not None:
+            observer.close()
     results = outcome.status.results
     console.print(summary_table(results, title=f"act ({agent.trained_on}): {len(results)} trial(s) in {out}"))
     sig = np.array([r.sigma_pa for r in results if r.complete and math.isfinite(r.sigma_pa)])
@@ -174,6 +181,6 @@ def eval_cmd(
         console.print(f"policy step: p50 {lat['p50_ms']:.1f} ms, p99 {lat['p99_ms']:.1f} ms, max {lat['max_ms']:.1f} ms "
                       f"over {int(lat['n'])} steps (control period {1000 / cfg.protocol.rate_hz:.1f} ms)",
                       highlight=False)
-    if outcome.interrupted:
-        console.print("[yellow]interrupted: the trial in progress was kept with complete = False[/]")
-    return 0
+    from squeezelab.display import report_outcome
+
+    raise typer.Exit(report_outcome(console, outcome))

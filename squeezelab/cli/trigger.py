@@ -21,7 +21,8 @@ from typing import Optional
 import typer
 
 from squeezelab.cli import app, console
-from squeezelab.config import ConfigError, GelloTriggerCfg, load_config
+from squeezelab.config import ConfigError, load_config
+from squeezelab.drivers.gello_trigger_config import GelloTriggerConfig
 from squeezelab.devices import DeviceError
 
 #: Smallest travel (degrees) that counts as a real squeeze.
@@ -114,7 +115,7 @@ def calibrate_trigger(
         raise ConfigError("calibrate-trigger writes into a rig config: give it with --config FILE")
     cfg = load_config(config)
     t = cfg.rig.trigger
-    if not isinstance(t, GelloTriggerCfg):
+    if not isinstance(t, GelloTriggerConfig):
         raise ConfigError(f"{config}: rig.trigger.driver is {t.driver!r}; calibrate-trigger needs the 'gello' trigger")
     cfg.require_settings(["trigger"])
     text = config.read_text(encoding="utf-8")
@@ -141,6 +142,6 @@ def calibrate_trigger(
         )
     _write_atomically(config, set_trigger_angles(text, open_deg, closed_deg, str(config)))
     check = load_config(config).rig.trigger
-    assert isinstance(check, GelloTriggerCfg)
+    assert isinstance(check, GelloTriggerConfig)
     console.print(f"Wrote open_deg = {check.open_deg:.2f}, closed_deg = {check.closed_deg:.2f} to {config}",
                   highlight=False)

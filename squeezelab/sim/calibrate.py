@@ -1,4 +1,4 @@
-"""Calibration of the simulated rig against the paper's numbers.
+"""Calibration of the simulated rig against the paper's numbers (:mod:`squeezelab.paper`).
 
 :func:`run_calibration` collects, on the simulated rig, a PI set like the
 paper's (42 trials from 5 bottles) and constant-speed trials at 0.6, 1.1 and
@@ -18,13 +18,14 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from squeezelab.agents.base import make_agent
+from squeezelab import paper
+from squeezelab.agents.registry import make_agent
 from squeezelab.config import Config
 from squeezelab.episodes import COMMAND_WIDTH, list_episodes, read_episode
 from squeezelab.metrics import DISCARD_S, scale_fit, sigma
 from squeezelab.session import run_collection
 
-CONSTANT_SPEEDS = (0.6, 1.1, 1.25)
+CONSTANT_SPEEDS = paper.CONSTANT_SPEEDS_MM_S
 
 
 @dataclass
@@ -63,13 +64,13 @@ def trial_figures(path: Path) -> TrialFigures:
 def _collect(cfg: Config, agent_name: str, out: Path, trials: int | None, bottles: int | None,
              console: Console | None, **kw) -> float:
     agent = make_agent(agent_name, cfg, **kw)
-    p_init = cfg.agents.constant.p_init if agent_name == "constant" else None
     outcome = asyncio.run(run_collection(cfg, agent, out, trials=trials, bottles=bottles, console=console,
-                                         live=console is not None, p_init_mode=p_init))
+                                         live=console is not None))
     return outcome.sim_seconds
 
 
-def run_calibration(cfg: Config, trials: int = 42, bottles: int = 5, out: Path | None = None,
+def run_calibration(cfg: Config, trials: int = paper.DATASETS[paper.PI].n, bottles: int = paper.TRAIN_BOTTLES,
+                    out: Path | None = None,
                     console: Console | None = None, constant_trials: int = 3) -> CalibrationReport:
     with tempfile.TemporaryDirectory(prefix="squeezelab-calibrate-") as tmp:
         root = Path(out) if out is not None else Path(tmp)
@@ -104,20 +105,24 @@ def calibration_table(r: CalibrationReport) -> Table:
     t.add_column("quantity")
     t.add_column("paper", justify="right")
     t.add_column("simulator", justify="right")
-    t.add_row("PI trials / complete", "42 from 5 bottles", f"{len(r.pi)} / {len(done)} ({r.trials_per_bottle:.1f} per bottle)")
-    t.add_row("PI σ, mean ± sd (Pa)", "30 ± 7", _ms([x.sigma for x in done]))
-    t.add_row("PI σ, typical (median) trial (Pa)", "26", _med([x.sigma for x in done], ".1f"))
-    t.add_row("PI flow rate, median (g/s)", "1.22", _med([x.flow for x in done]))
+    pi = paper.DATASETS[paper.PI]
+    t.add_row("PI trials / complete", f"{pi.n} from {paper.TRAIN_BOTTLES} bottles",
+              f"{len(r.pi)} / {len(done)} ({r.trials_per_bottle:.1f} per bottle)")
+    t.add_row("PI σ, mean ± sd (Pa)", f"{pi.mean:.0f} ± {pi.sd:.0f}", _ms([x.sigma for x in done]))
+    t.add_row("PI σ, typical (median) trial (Pa)", f"{paper.PI_TYPICAL_SIGMA_PA:.0f}", _med([x.sigma for x in done], ".1f"))
+    t.add_row("PI flow rate, median (g/s)", f"{paper.PI_FLOW_G_S:.2f}", _med([x.flow for x in done]))
     t.add_row("PI flow rate, range (g/s)", "—",
               f"{min(x.flow for x in done):.2f} .. {max(x.flow for x in done):.2f}" if done else "—")
-    t.add_row("PI scale linear-fit RMSE, median (g)", "0.07", _med([x.rmse for x in done]))
-    t.add_row("PI closing speed, median (mm/s)", "≈ 0.6", _med([x.speed for x in done]))
-    t.add_row("PI trial duration, median (s)", "≈ 20", _med([x.duration for x in done], ".1f"))
+    t.add_row("PI scale linear-fit RMSE, median (g)", f"{paper.PI_FIT_RMSE_G:.2f}", _med([x.rmse for x in done]))
+    t.add_row("PI closing speed, median (mm/s)", f"≈ {paper.PI_CLOSING_SPEED_MM_S:g}", _med([x.speed for x in done]))
+    t.add_row("PI trial duration, median (s)", f"≈ {paper.PI_TRIAL_DURATION_S:.0f}",
+              _med([x.duration for x in done], ".1f"))
     pi_rmse = np.median([x.rmse for x in done]) if done else math.nan
     for v, trials in r.constant.items():
-        paper = "0.85 (> 10x PI)" if v == 0.6 else "similar drift"
+        theirs = (f"{paper.CONSTANT_FIT_RMSE_G:.2f} (> {paper.CONSTANT_RMSE_RATIO:.0f}x PI)"
+                  if v == paper.CONSTANT_SPEEDS_MM_S[0] else "similar drift")
         rm = [x.rmse for x in trials]
         ratio = np.median(rm) / pi_rmse if math.isfinite(pi_rmse) and pi_rmse > 0 else math.nan
-        t.add_row(f"constant {v:g} mm/s: fit RMSE, median (g)", paper, f"{_med(rm)} ({ratio:.0f}x PI)")
+        t.add_row(f"constant {v:g} mm/s: fit RMSE, median (g)", theirs, f"{_med(rm)} ({ratio:.0f}x PI)")
         t.add_row(f"constant {v:g} mm/s: σ, median (Pa)", "drifts", _med([x.sigma for x in trials], ".0f"))
     return t

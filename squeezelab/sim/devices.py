@@ -18,8 +18,11 @@ from squeezelab.config import Config
 from squeezelab.devices import (
     Arm, Camera, DeviceError, Gripper, PressureSensor, Sample, Scale, ScaleReading, Stream, Tactile, Trigger,
 )
+from squeezelab.episodes import TACTILE_SHAPE, TAXELS
 from squeezelab.sim.engine import SimEngine
 from squeezelab.sim.render import Snapshot, WristCameraRenderer
+
+_CHANNELS = TACTILE_SHAPE[0] * TACTILE_SHAPE[1]     # 12 force components of the fingertip
 
 
 class LazyStream(Stream):
@@ -179,7 +182,7 @@ class SimTactile(Tactile):
         self.engine = engine
         self.rng = engine.rng("tactile")
         self.forces = LazyStream("tactile")
-        self._drift = [0.0] * 12
+        self._drift = [0.0] * _CHANNELS
         self._drift_t = clock.now()
         self._held = False
         self.new_grasp()
@@ -215,35 +218,35 @@ class SimTactile(Tactile):
         return self._next
 
     def _forces(self, t: float, normal: float, shear: float, contact_w: float) -> np.ndarray:
-        """(4, 3) forces in N: the contact spread over the taxels, plus drift and noise, clamped.
+        """TACTILE_SHAPE (4, 3) forces in N: the contact spread over the taxels, plus drift and noise, clamped.
 
-        Plain float arithmetic on 12 numbers (numpy's per-call cost would dominate)."""
+        Plain float arithmetic on the 12 components (numpy's per-call cost would dominate)."""
         c = self.c
         dt = t - self._drift_t
         self._drift_t = t
-        z = self.rng.standard_normal(24).tolist()
+        z = self.rng.standard_normal(2 * _CHANNELS).tolist()
         drift = self._drift
         if c.drift_n_sqrt_s > 0 and dt > 0:
             k = c.drift_n_sqrt_s * math.sqrt(dt)
-            for i in range(12):
+            for i in range(_CHANNELS):
                 drift[i] += k * z[i]
         noise = c.noise_n
-        out = [drift[i] + noise * z[12 + i] for i in range(12)]
+        out = [drift[i] + noise * z[_CHANNELS + i] for i in range(_CHANNELS)]
         if normal > 0:
             spread = 2.5 + 0.25 * contact_w
             inv = -0.5 / (spread * spread)
             wts = [math.exp(d * inv) for d in self._d2]
             total = sum(wts)
-            for i in range(4):
+            for i in range(TAXELS):
                 wi = wts[i] / total
                 out[3 * i] += 0.08 * normal * wi * self._side[i]
                 out[3 * i + 1] += shear * wi
                 out[3 * i + 2] -= normal * wi
-        for i in range(4):
+        for i in range(TAXELS):
             for j, (lo, hi) in enumerate(((-5.0, 5.0), (-5.0, 5.0), (-10.0, 0.0))):
                 v = out[3 * i + j]
                 out[3 * i + j] = lo if v < lo else (hi if v > hi else v)
-        return np.array(out, dtype=np.float32).reshape(4, 3)
+        return np.array(out, dtype=np.float32).reshape(TACTILE_SHAPE)
 
 
 class SimCamera(Camera):
@@ -399,16 +402,20 @@ class SimArm(Arm):
 
 
 class SimTrigger(Trigger):
-    """The Gello trigger twin; who squeezes it (a model of the operator, or a
-    person at the keyboard) is plugged in by the teleop setup."""
+    """The Gello trigger twin, read ``rate_hz`` times a second.  Who squeezes it is its
+    ``source`` (time -> 0..1): nobody here (driver ``sim``: it stays released); the
+    operator model (``sim-operator``, :class:`squeezelab.sim.operator.OperatorTrigger`)
+    or a person at the keyboard (``keyboard``, :class:`squeezelab.sim.keyboard.KeyboardTrigger`)."""
 
     driver = "sim"
 
-    def __init__(self, cfg: Config, clock: Clock, engine: SimEngine, rate_hz: float = 100.0) -> None:
-        super().__init__(clock)
+    def __init__(self, cfg: Config, clock: Clock, engine: SimEngine) -> None:
+        rc = cfg.rig.trigger
+        super().__init__(clock, rc.stale_after_s)
         self.engine = engine
-        self.rate_hz = rate_hz
+        self.rate_hz = rc.rate_hz
         self.source: Callable[[float], float] | None = None
+        self.rest = 0.0
         self._next = math.inf
         engine.add(self)
 
@@ -421,8 +428,7 @@ class SimTrigger(Trigger):
         return self._next
 
     def on_event(self, t: float) -> float:
-        if self.source is not None:
-            v = float(self.source(t))
-            self.value.publish(min(1.0, max(0.0, v)), t)
+        v = self.rest if self.source is None else float(self.source(t))
+        self.value.publish(min(1.0, max(0.0, v)), t)
         self._next = t + 1.0 / self.rate_hz
         return self._next

@@ -1,12 +1,14 @@
 """Simulated people for the manual trials: they hold the bottle, turn it and squeeze it by hand.
 
-Two parts, plugged into a simulated rig by :func:`plug_people`:
+Two parts, built by the rig for the ``sim`` hand (``rig.hand.driver = "sim"``):
 
-* :class:`SimPerson` -- the rig's assistant.  The manual protocol tells the
-  person what to do through ``assistant.confirm(instruction)``; the simulated
-  person reads the instruction's ``kind`` and does it: takes the (full) bottle,
-  turns it upright or upside down (``world.turn``, ``hand.turn_s``), starts
-  squeezing, lets go.  Like a person it answers once the bottle is turned.
+* :class:`SimHand` -- the rig's hand (:class:`~squeezelab.devices.Hand`).  The
+  manual protocol tells the person what to do through
+  ``hand.instruct(instruction)``; the simulated person reads the
+  :class:`~squeezelab.devices.Instruction`'s fields and does it: takes the
+  (full) bottle, turns it upright or upside down (``world.turn``,
+  ``hand.turn_s``), starts squeezing, lets go.  Like a person it answers once
+  the bottle is turned.
 * :class:`HandModel` -- the squeezing hand, an event source of the simulator
   (updated ``rate_hz`` times a second), which sets the volume the hand presses
   out of the bottle (``world.hand_ml``).  There is no gripper.
@@ -44,10 +46,13 @@ from typing import Any
 
 import numpy as np
 
-from squeezelab.assistant import SimAssistant
-from squeezelab.config import HandModelCfg
-from squeezelab.sim.engine import Randoms
+from squeezelab.clock import Clock
+from squeezelab.config import Config
+from squeezelab.devices import Hand, Instruction
+from squeezelab.sim.engine import SimEngine
+from squeezelab.sim.params import HandModelConfig
 from squeezelab.sim.perception import SeenFlow
+from squeezelab.sim.randoms import Randoms
 
 STRATEGIES = ("steady", "pulse", "ramp", "over")
 GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
@@ -90,7 +95,7 @@ class Person:
 class HandModel:
     """The hand of the current person, squeezing the simulated bottle (``world.hand_ml``)."""
 
-    def __init__(self, cfg: HandModelCfg, world: Any, rng: np.random.Generator) -> None:
+    def __init__(self, cfg: HandModelConfig, world: Any, rng: np.random.Generator) -> None:
         self.c = cfg
         self.world = world
         # One integer from the named stream seeds every person's own generator; one number places
@@ -271,24 +276,33 @@ class HandModel:
         self._next_look = t + self._interval()
 
 
-class SimPerson(SimAssistant):
-    """The simulated person: refills like the simulator's assistant and does what the
-    manual protocol's instructions ask, with the :class:`HandModel` squeezing."""
+class SimHand(Hand):
+    """The ``sim`` hand: simulated people who do what the manual protocol's instructions
+    ask, the :class:`HandModel` squeezing the simulated bottle (parameters: ``[sim.hand]``)."""
 
-    def __init__(self, engine: Any, hand: HandModel, cfg: HandModelCfg) -> None:
-        super().__init__(engine)
-        self.hand = hand
-        self.c = cfg
+    driver = "sim"
+
+    def __init__(self, cfg: Config, clock: Clock, engine: SimEngine) -> None:
+        super().__init__(clock)
+        self.engine = engine
+        self.c = cfg.sim.hand
+        self.hand = HandModel(self.c, engine.world, engine.rng("hand"))
+        engine.add(self.hand)
+        #: Every instruction's kind, in order (for the tests).
         self.told: list[str] = []
 
-    async def confirm(self, message: str) -> None:
-        kind = getattr(message, "kind", None)
-        self.told.append(kind or "")
+    @property
+    def where(self) -> str:
+        return "simulated people"
+
+    async def instruct(self, instruction: Instruction) -> None:
+        kind = instruction.kind
+        self.told.append(kind)
         engine = self.engine
         now = engine.sync()
         world = engine.world
         if kind == "person":
-            self.hand.new_person(int(getattr(message, "person", 0)))
+            self.hand.new_person(instruction.person)
         elif kind in ("upright", "empty", "release"):
             self.hand.release()
             if world.orient > 0.0:
@@ -300,16 +314,4 @@ class SimPerson(SimAssistant):
                 world.turn(now, self.c.turn_s, inverted=True)
                 await engine.clock.sleep(self.c.turn_s)
         elif kind == "squeeze":
-            self.hand.start(now, getattr(message, "trial_in_bottle", None))
-
-
-def plug_people(rig: Any, cfg: HandModelCfg) -> SimPerson:
-    """Let simulated people do the manual trials on the rig's simulated bottle; returns the person."""
-    engine = rig.engine
-    if engine is None:
-        raise ValueError("simulated people need the simulated bottle (rig.pressure.driver = 'sim')")
-    hand = HandModel(cfg, engine.world, engine.rng("hand"))
-    engine.add(hand)
-    person = SimPerson(engine, hand, cfg)
-    rig.assistant = person
-    return person
+            self.hand.start(now, instruction.trial_in_bottle)

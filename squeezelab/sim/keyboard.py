@@ -1,13 +1,14 @@
 """A person squeezes the simulated Gello trigger from the keyboard, in real time.
 
-``squeezelab collect --agent teleop --operator keyboard`` runs the simulated
-rig at wall-clock speed; the person watches a live view of the stream and the
+The ``keyboard`` trigger (``rig.trigger.driver = "keyboard"``, or
+``squeezelab collect --agent teleop --operator keyboard``) forces the
+real-time clock on the simulated rig; the person watches a live view of the stream and the
 pressure and nudges the trigger with the keys:
 
 =====================  ==========================================
-up arrow, ``k``, ``+``   squeeze a little (``agents.teleop.keyboard_step``)
+up arrow, ``k``, ``+``   squeeze a little (``rig.trigger.step``)
 down arrow, ``j``, ``-`` ease off a little
-page up, ``K``           squeeze a lot (``agents.teleop.keyboard_big_step``)
+page up, ``K``           squeeze a lot (``rig.trigger.big_step``)
 page down, ``J``         ease off a lot
 space                    release the trigger
 ``q``                    end the run, as Ctrl-C does
@@ -17,7 +18,7 @@ Keys are read by a thread from the terminal switched to *cbreak* mode (each
 key arrives at once, no echo, Ctrl-C still interrupts); the event loop never
 waits for it.  The terminal is restored when the operator is closed, and at
 interpreter exit whatever happens.  The live view is drawn by rich on its own
-refresh thread from the simulated world (the keyboard operator exists only on
+refresh thread from the simulated world (the keyboard trigger exists only on
 the simulated rig): a trigger bar, a drawing of the stream whose thickness
 follows the flow (drops below the stream's continuity limit), the flow, and
 the pressure above the resting pressure.
@@ -39,7 +40,11 @@ from rich.panel import Panel
 from rich.table import Table
 from rich.text import Text
 
+from squeezelab.clock import Clock
 from squeezelab.config import Config
+from squeezelab.devices import DeviceError, DeviceStatus
+from squeezelab.sim.devices import SimTrigger
+from squeezelab.sim.engine import SimEngine
 
 #: Key sequences (as bytes from the terminal) and what they do.
 KEYS: dict[bytes, str] = {
@@ -55,13 +60,14 @@ HELP = "↑/k squeeze · ↓/j ease off · PgUp/K PgDn/J big steps · space rele
 
 
 class KeyboardOperator:
-    """The trigger's source: its value is whatever the keys made it (0..1)."""
+    """The trigger's source: its value is whatever the keys made it (0..1), ``step`` and
+    ``big_step`` per press."""
 
-    def __init__(self, cfg: Config, console: Console | None = None, fd: int | None = None) -> None:
-        t = cfg.agents.teleop
-        self.step = t.keyboard_step
-        self.big_step = t.keyboard_big_step
-        self.w_grasp = cfg.protocol.grasp_width_mm
+    def __init__(self, cfg: Config, console: Console | None = None, fd: int | None = None,
+                 step: float = 0.005, big_step: float = 0.05) -> None:
+        self.step = step
+        self.big_step = big_step
+        self.w_grasp = cfg.grasp_width_mm
         self.w_min = cfg.safety.w_min_mm
         # The protocol lets an inverted bottle settle and reads P_rest before the trial starts.
         self.start_after_s = cfg.protocol.settle_s + cfg.protocol.average_s
@@ -71,7 +77,7 @@ class KeyboardOperator:
         self.value = 0.0
         self.presses = 0
         self.quit_requested = False
-        self.rig: Any = None
+        self.world: Any = None
         self._buf = b""
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -129,14 +135,6 @@ class KeyboardOperator:
         return done
 
     # ------------------------------------------------------------------ lifecycle
-    def attach(self, rig: Any) -> None:
-        """``setup(rig)``: squeeze the rig's simulated trigger; start reading keys and the live view."""
-        if rig.engine is None or rig.trigger is None or not hasattr(rig.trigger, "source"):
-            raise ValueError("the keyboard operator needs the simulated trigger (rig.trigger.driver = 'sim')")
-        self.rig = rig
-        rig.trigger.source = self
-        self.start()
-
     def start(self) -> None:
         fd = sys.stdin.fileno() if self.fd is None else self.fd
         self.fd = fd
@@ -204,15 +202,14 @@ class KeyboardOperator:
         return _trial_hint_text(since, self.start_after_s)
 
     def __rich__(self) -> Panel:
-        rig = self.rig
-        world = rig.engine.world if rig is not None else None
+        world = self.world
         v = self.value
         bar_w = 40
         n = int(round(v * bar_w))
         trig = Text.assemble(("█" * n, "bold cyan"), ("░" * (bar_w - n), "dim"), f"  {v:5.3f}")
         grid = Table.grid(padding=(0, 2))
         grid.add_row("trigger", trig)
-        grid.add_row("opening", f"asks {self.target_width():5.1f} mm" + _measured(rig))
+        grid.add_row("opening", f"asks {self.target_width():5.1f} mm" + _measured(world))
         if world is not None:
             flow = world.stream_flow_g_s()
             rest = world.p_atm + world.flow_law.p_threshold
@@ -223,7 +220,7 @@ class KeyboardOperator:
             grid.add_row("trial", self._trial_hint(world.t, orient >= 0.999))
             grid.add_row("flow", f"{flow:5.2f} g/s")
             grid.add_row("P − P_rest", f"{gauge:+7.0f} Pa  " + _gauge_bar(gauge))
-            grid.add_row("scale", _scale(rig))
+            grid.add_row("scale", f"{world.pan_g:5.1f} g")
             stream = stream_drawing(flow, world.t, inverted=orient >= 0.999)
         else:
             stream = Text("")
@@ -242,16 +239,11 @@ def _trial_hint_text(inverted_for: float | None, start_after: float) -> str:
     return "running: keep the stream thin and constant"
 
 
-def _measured(rig: Any) -> str:
-    g = getattr(rig, "gripper", None) if rig is not None else None
-    s = g.width.latest() if g is not None else None
-    return "" if s is None else f", is {s.value:5.1f} mm"
-
-
-def _scale(rig: Any) -> str:
-    sc = getattr(rig, "scale", None) if rig is not None else None
-    s = sc.weight.latest() if sc is not None else None
-    return "—" if s is None else f"{s.value.grams:5.1f} g"
+def _measured(world: Any) -> str:
+    if world is None:
+        return ""
+    w = world.gripper.width if world.external_width is None else world.external_width
+    return f", is {w:5.1f} mm"
 
 
 def _gauge_bar(gauge: float, full_pa: float = 4000.0, width: int = 20) -> str:
@@ -283,3 +275,44 @@ def stream_drawing(flow_g_s: float, t: float, inverted: bool, rows: int = 9, dri
     for _ in range(rows):
         out.append(" " * pad + glyph + "\n", style="cyan")
     return out
+
+
+class KeyboardTrigger(SimTrigger):
+    """The ``keyboard`` trigger: the simulated Gello trigger, moved by a person at the keyboard
+    (:class:`KeyboardOperator`), who watches its live view.  Needs a terminal; the rig
+    config forces the real-time clock for it."""
+
+    driver = "keyboard"
+
+    def __init__(self, cfg: Config, clock: Clock, engine: SimEngine, console: Console | None = None,
+                 fd: int | None = None) -> None:
+        super().__init__(cfg, clock, engine)
+        rc = cfg.rig.trigger
+        self.operator = KeyboardOperator(cfg, console if console is not None else Console(), fd=fd,
+                                         step=rc.step, big_step=rc.big_step)
+        self.operator.world = engine.world
+        self.source = self.operator
+
+    @property
+    def where(self) -> str:
+        return "simulated trigger, keyboard"
+
+    async def connect(self) -> None:
+        fd = sys.stdin.fileno() if self.operator.fd is None else self.operator.fd
+        if not (os.isatty(fd) and sys.stdout.isatty()):
+            raise DeviceError("the keyboard trigger needs a terminal (stdin and stdout are not a TTY)",
+                              "run it in a terminal, or use rig.trigger.driver = 'sim-operator'")
+        self.operator.start()
+        await super().connect()
+
+    async def disconnect(self) -> None:
+        self.operator.close()
+        await super().disconnect()
+
+
+async def probe(cfg: Any, clock: Clock, timeout: float) -> DeviceStatus:
+    """``squeezelab devices``: the keyboard trigger is ready where there is a terminal to read keys from."""
+    tty = sys.stdin.isatty() and sys.stdout.isatty()
+    return DeviceStatus(kind="trigger", driver="keyboard", where="this terminal", connected=tty,
+                        detail="keys move the simulated trigger" if tty else "stdin or stdout is not a terminal",
+                        hint=None if tty else "run it in a terminal, or use rig.trigger.driver = 'sim-operator'")

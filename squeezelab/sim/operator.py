@@ -1,7 +1,8 @@
 """A model of the human teleoperator who squeezes the Gello trigger while watching the stream.
 
-It is plugged into the simulated trigger (``SimTrigger.source``), which reads
-it at 100 Hz; the teleop agent then maps the trigger to the gripper exactly as
+It is the source of the ``sim-operator`` trigger (:class:`OperatorTrigger`,
+the rig config's default trigger: ``rig.trigger.driver = "sim-operator"``),
+which reads it at 100 Hz; the teleop agent then maps the trigger to the gripper exactly as
 it would a person's.  What the model knows of the world is what the paper's
 operator knew: whether the robot holds the bottle upside down, and how the
 stream looks -- never the pressure.
@@ -42,9 +43,13 @@ from typing import Callable
 
 import numpy as np
 
-from squeezelab.config import OperatorModelCfg
-from squeezelab.sim.engine import Randoms
+from squeezelab.clock import Clock
+from squeezelab.config import Config
+from squeezelab.sim.devices import SimTrigger
+from squeezelab.sim.engine import SimEngine
+from squeezelab.sim.params import OperatorModelConfig
 from squeezelab.sim.perception import SeenFlow
+from squeezelab.sim.randoms import Randoms
 
 IDLE = "idle"           # bottle not inverted: finger off the trigger
 WAITING = "waiting"     # inverted, the trial has not started yet
@@ -62,7 +67,7 @@ class OperatorModel:
     model's perception history is sampled at the trigger's own rate.
     """
 
-    def __init__(self, cfg: OperatorModelCfg, rng: np.random.Generator,
+    def __init__(self, cfg: OperatorModelConfig, rng: np.random.Generator,
                  flow: Callable[[], float], inverted: Callable[[], bool]) -> None:
         self.c = cfg
         self.rng = Randoms(rng, block=1024)
@@ -94,7 +99,7 @@ class OperatorModel:
         self.last_judged = math.nan
 
     @classmethod
-    def for_world(cls, cfg: OperatorModelCfg, world, rng: np.random.Generator) -> "OperatorModel":
+    def for_world(cls, cfg: OperatorModelConfig, world, rng: np.random.Generator) -> "OperatorModel":
         """The operator watching the simulated bottle (a :class:`~squeezelab.sim.physics.BottleWorld`)."""
         return cls(cfg, rng, flow=world.stream_flow_g_s, inverted=lambda: world.orient >= 0.999)
 
@@ -204,11 +209,17 @@ class OperatorModel:
         return self.value
 
 
-def plug_operator(rig, cfg: OperatorModelCfg) -> OperatorModel:
-    """Let the operator model squeeze the rig's simulated trigger; returns the model."""
-    engine = rig.engine
-    if engine is None or rig.trigger is None or not hasattr(rig.trigger, "source"):
-        raise ValueError("the operator model needs the simulated trigger (rig.trigger.driver = 'sim')")
-    model = OperatorModel.for_world(cfg, engine.world, engine.rng("operator"))
-    rig.trigger.source = model
-    return model
+class OperatorTrigger(SimTrigger):
+    """The ``sim-operator`` trigger: the simulated Gello trigger, squeezed by the operator model
+    watching the simulated stream (parameters: ``[sim.operator]``)."""
+
+    driver = "sim-operator"
+
+    def __init__(self, cfg: Config, clock: Clock, engine: SimEngine) -> None:
+        super().__init__(cfg, clock, engine)
+        self.model = OperatorModel.for_world(cfg.sim.operator, engine.world, engine.rng("operator"))
+        self.source = self.model
+
+    @property
+    def where(self) -> str:
+        return "simulated trigger, operator model"

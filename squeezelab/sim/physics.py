@@ -60,14 +60,10 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
-
 import numpy as np
 
 from squeezelab.config import BottleCfg, SimConfig
-
-if TYPE_CHECKING:
-    from squeezelab.sim.engine import Randoms
+from squeezelab.sim.randoms import Randoms
 
 G = 9.81
 
@@ -164,7 +160,7 @@ class GripperMotion:
 class BottleWorld:
     """State and time integration of the bottle, its liquid, the gripper and the scale pan."""
 
-    def __init__(self, cfg: SimConfig, rng: "Randoms", t0: float = 0.0) -> None:
+    def __init__(self, cfg: SimConfig, rng: Randoms, t0: float = 0.0) -> None:
         self.cfg = cfg
         b = cfg.bottle
         self.b = b
@@ -341,7 +337,6 @@ class BottleWorld:
         return hist[0][1]
 
     def _step(self, dt: float) -> None:
-        b = self.b
         t = self.t + dt
         self._p_hist.append((self.t, self.p_open))
         moving = False

@@ -12,6 +12,10 @@ pseudo-terminal pair for serial devices, a socket, or a bleak backend for BLE
 * :mod:`fakes.fake_ble` -- the instrumented bottle as a BLE peripheral, with
   bleak client and scanner backends that reach it.
 
+:mod:`fakes.act` is not a device: it holds the ACT tests' tiny configs and
+data helpers (their session fixtures ``act_data`` and ``act_ckpt`` are in
+tests/conftest.py).
+
 The fakes take their values from callbacks, so a test can feed them the
 simulated world's state and run the whole protocol against a real driver
 (tests/test_mixed_rig.py).

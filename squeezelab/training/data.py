@@ -10,6 +10,8 @@
 * Normalisation statistics are the mean and std over every regulation step
   of the training trials, concatenated (trials of any length -- no stacking
   of equal-length episodes as the original ACT's loader needs).
+* Batches are assembled in a background thread while the previous step
+  computes (:class:`Prefetcher`).
 * Images: when they fit in ``cache_images_mb``, each trial's regulation
   images are read into memory once, in one sequential read (about 0.2 ms a
   frame at 72x96; a batch then costs a copy); otherwise they are read per
@@ -320,6 +322,65 @@ class ShardedSampler:
             out.extend(take.tolist())
             self.pos += len(take)
         return np.asarray(out, dtype=np.int64)
+
+
+class Prefetcher:
+    """Batches assembled ahead of the training step in a background thread (loading overlaps compute).
+
+    The thread draws index batches from ``sampler`` and assembles them with
+    ``dataset.batch`` (then ``convert``, e.g. to tensors) up to ``depth``
+    batches ahead; :meth:`next` hands them over in order, each with the
+    sampler state *after* it, so a checkpoint saves the position of the last
+    batch actually trained on (not of the ones waiting) and ``--resume`` sees
+    exactly the batches an uninterrupted run would.  The step releases the
+    GIL inside torch, and a batch is mostly memory copies, so one thread is
+    enough; an exception in the thread is raised by :meth:`next`.
+    """
+
+    _END = object()
+
+    def __init__(self, dataset: "ChunkDataset", sampler: "ShardedSampler", depth: int = 2,
+                 convert: Any = None) -> None:
+        import queue
+        import threading
+
+        self.dataset, self.sampler = dataset, sampler
+        self.convert = convert or (lambda b: b)
+        self._q: "queue.Queue[Any]" = queue.Queue(maxsize=max(1, depth))
+        self._stop = threading.Event()
+        self.state = sampler.state()
+        self._thread = threading.Thread(target=self._run, name="act-loader", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                idx = self.sampler.next_batch()
+                item = (self.convert(self.dataset.batch(idx)), self.sampler.state())
+                while not self._stop.is_set():
+                    try:
+                        self._q.put(item, timeout=0.1)
+                        break
+                    except Exception:  # queue.Full
+                        continue
+        except BaseException as e:  # noqa: BLE001 - handed to the consumer
+            self._q.put((self._END, e))
+
+    def next(self) -> Any:
+        batch, state = self._q.get()
+        if batch is self._END:
+            raise state
+        self.state = state
+        return batch
+
+    def close(self) -> None:
+        self._stop.set()
+        try:
+            while True:
+                self._q.get_nowait()
+        except Exception:  # queue.Empty
+            pass
+        self._thread.join(timeout=5)
 
 
 def validation_indices(n: int, count: int, seed: int) -> np.ndarray:

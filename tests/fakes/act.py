@@ -1,9 +1,10 @@
-"""Shared helpers and fixtures for the ACT tests (imported by the other test_act_* modules).
+"""Helpers for the ACT tests (tests/test_act_*.py): tiny configs, a PI dataset, a tiny training.
 
 Everything is tiny: 24x32 camera images, a model of width 32 with one layer
 per stack (the ResNet18 backbone stays a real ResNet18), a few optimiser
-steps.  The dataset is collected once per session with the PI teacher on
-the simulated rig.
+steps.  The session-wide dataset and checkpoint built with these are the
+fixtures ``act_data`` and ``act_ckpt`` in tests/conftest.py.  Nothing here
+imports torch at import time: :func:`train_tiny` needs it when called.
 """
 
 from __future__ import annotations
@@ -11,11 +12,7 @@ from __future__ import annotations
 import asyncio
 from pathlib import Path
 
-import pytest
-
-torch = pytest.importorskip("torch")
-
-from squeezelab.config import ACTConfig, Config, load_config  # noqa: E402
+from squeezelab.config import ACTConfig, Config, load_config
 
 CAMERA = (24, 32)
 
@@ -28,7 +25,7 @@ def rig_config(camera: tuple[int, int] = CAMERA, max_duration_s: float = 20.0) -
 
 def collect(out: Path, trials: int = 3, seed: int = 0, camera: tuple[int, int] = CAMERA) -> Path:
     """Collect ``trials`` PI trials into ``out`` (a second or two)."""
-    from squeezelab.agents.base import make_agent
+    from squeezelab.agents.registry import make_agent
     from squeezelab.session import run_collection
 
     cfg = rig_config(camera)
@@ -59,33 +56,10 @@ def tiny_toml(path: Path, camera: tuple[int, int] = CAMERA, **act) -> Path:
 
 
 def train_tiny(data: Path, out: Path, **kw):
-    from squeezelab.agents.act.train import TrainOptions, train
+    from squeezelab.training.act import TrainOptions, train
 
     steps = kw.pop("steps", None)
     resume = kw.pop("resume", False)
     pretrained = kw.pop("pretrained_backbone", None)
     return train(TrainOptions(datasets=[data], out=out, cfg=tiny(**kw), steps=steps, resume=resume,
                               pretrained_backbone=pretrained, quiet=True))
-
-
-# Each test module imports these fixtures, which makes each module its own fixture
-# definition; the cache below makes the session really share one dataset and one checkpoint.
-_CACHE: dict[str, Path] = {}
-
-
-@pytest.fixture(scope="session")
-def act_data(tmp_path_factory) -> Path:
-    """Three complete PI trials with 24x32 images."""
-    if "data" not in _CACHE:
-        _CACHE["data"] = collect(tmp_path_factory.mktemp("act_data") / "pi")
-    return _CACHE["data"]
-
-
-@pytest.fixture(scope="session")
-def act_ckpt(act_data, tmp_path_factory) -> Path:
-    """A checkpoint folder trained for a few steps on :func:`act_data` (tests must not modify it)."""
-    if "ckpt" not in _CACHE:
-        out = tmp_path_factory.mktemp("act_ckpt") / "ckpt"
-        train_tiny(act_data, out, steps=4, val_every=2, save_every=2)
-        _CACHE["ckpt"] = out
-    return _CACHE["ckpt"]

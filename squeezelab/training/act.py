@@ -2,7 +2,7 @@
 
 What one run does:
 
-1. reads the complete trials of the dataset folders (:mod:`.data`), splits
+1. reads the complete trials of the dataset folders (:mod:`squeezelab.training.data`), splits
    them by trial into training and validation (from the seed), computes the
    normalisation statistics on the training trials;
 2. builds the model; loads a torchvision ResNet18 file into the backbone if
@@ -21,7 +21,7 @@ What one run does:
 Under ``torchrun`` (``WORLD_SIZE`` > 1) the process group is initialised
 from the environment (gloo on CPU, NCCL on GPUs), the model is wrapped in
 ``DistributedDataParallel``, each rank draws its own shard of every epoch
-(:class:`.data.ShardedSampler`), and only rank 0 validates and writes files.
+(:class:`squeezelab.training.data.ShardedSampler`), and only rank 0 validates and writes files.
 The ranks agree every step on whether to stop, so a signal stops all of them
 at the same step.
 """
@@ -34,7 +34,6 @@ import signal
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Any, Iterator
 
@@ -45,8 +44,10 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from squeezelab import __version__
 from squeezelab.agents.act._torch import nn, torch
 from squeezelab.agents.act.checkpoint import LAST, BEST, CheckpointError, load_checkpoint, save_checkpoint
-from squeezelab.agents.act.data import (
-    ChunkDataset, DatasetError, ShardedSampler, compute_stats, scan, split, trained_on, validation_indices,
+from squeezelab.clock import utc_timestamp
+from squeezelab.training.data import (
+    ChunkDataset, DatasetError, Prefetcher, ShardedSampler, compute_stats, scan, split, trained_on,
+    validation_indices,
 )
 from squeezelab.agents.act.model import ACT, ModelSpec, act_loss, count_parameters
 from squeezelab.agents.act.resnet import load_pretrained_file
@@ -364,8 +365,8 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
     def meta_now(kind: str, loss: float) -> dict[str, Any]:
         return {**base_meta, "kind": kind, "step": step, "steps": total_steps, "train_loss": loss,
                 "best_val_l1": None if not math.isfinite(best_l1) else best_l1, "best_step": best_step,
-                "history": history[-200:], "sampler": sampler.state(),
-                "created": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+                "history": history[-200:], "sampler": loader.state if loader is not None else sampler.state(),
+                "created": utc_timestamp()}
 
     saved_at = -1
 
@@ -401,6 +402,8 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
         if step >= total_steps:
             say(f"already at step {step} of {total_steps}: nothing to train (give a larger --steps)")
 
+    # batches are assembled in a background thread while the step computes (sampler state per batch)
+    loader = Prefetcher(train_ds, sampler, depth=2, convert=lambda b: _to(b, device)) if step < total_steps else None
     stop = StopFlag()
     loss_value = float("nan")
     interrupted = False
@@ -408,53 +411,57 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
     start_step = step
     model.train()
     progress = _progress(console, opts.quiet or not dist.main)
-    with stop.installed(), progress:
-        task = progress.add_task("train", total=total_steps, completed=step, loss=float("nan"), val="-", sps=0.0)
-        while step < total_steps:
-            if dist.any_true(stop.requested):
-                interrupted = True
-                break
-            b = _to(train_ds.batch(sampler.next_batch()), device)
-            with autocast(device, precision):
-                out_ = net(b["images"], b["state"], b["actions"], b["is_pad"])
-            losses = act_loss(out_, model.normalise_actions(b["actions"]), b["is_pad"], cfg.kl_weight)
-            optimizer.zero_grad(set_to_none=True)
-            losses["loss"].backward()
-            if cfg.grad_clip_norm > 0:
-                nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
-            optimizer.step()
-            step += 1
-            loss_value = float(losses["loss"].detach())
-            if not math.isfinite(loss_value):
-                save_last(loss_value)
-                raise TrainError(f"loss is {loss_value} at step {step} (last.pt saved); lower lr or check the data")
-            sps = (step - start_step) / max(time.perf_counter() - t_start, 1e-9)
-            progress.update(task, completed=step, loss=loss_value, sps=sps)
-            if opts.progress is not None and dist.main:
-                opts.progress(step, total_steps)
-            last_step = step == total_steps
-            if dist.main and (step % cfg.val_every == 0 or last_step):
-                entry = {"step": float(step), "loss": loss_value, "l1": float(losses["l1"].detach()),
-                         "kl": float(losses["kl"].detach())}
-                if val_ds is not None:
-                    v = validate(model, val_ds, val_idx, cfg.batch_size, device, precision, cfg.kl_weight)
-                    entry.update({f"val_{k}": x for k, x in v.items()})
-                    improved = v["l1_zero"] < best_l1
-                    if improved:
-                        best_l1, best_step = v["l1_zero"], step
-                    history.append(entry)
-                    progress.update(task, val=f"{v['l1_zero']:.4f}" + (" *" if improved else ""))
-                    msg = (f"step {step}/{total_steps}  loss {loss_value:.4f}  val l1 {v['l1_zero']:.4f}"
-                           f"{' (best)' if improved else ''}  {sps:.2f} steps/s")
-                    if opts.quiet:
-                        say(msg, highlight=False)
-                    if improved:
-                        save_best(loss_value)
-                else:
-                    history.append(entry)
-            if dist.main and (step % cfg.save_every == 0 or last_step):
-                save_last(loss_value)
-        seconds = time.perf_counter() - t_start
+    try:
+        with stop.installed(), progress:
+            task = progress.add_task("train", total=total_steps, completed=step, loss=float("nan"), val="-", sps=0.0)
+            while step < total_steps:
+                if dist.any_true(stop.requested):
+                    interrupted = True
+                    break
+                b = loader.next()
+                with autocast(device, precision):
+                    out_ = net(b["images"], b["state"], b["actions"], b["is_pad"])
+                losses = act_loss(out_, model.normalise_actions(b["actions"]), b["is_pad"], cfg.kl_weight)
+                optimizer.zero_grad(set_to_none=True)
+                losses["loss"].backward()
+                if cfg.grad_clip_norm > 0:
+                    nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
+                optimizer.step()
+                step += 1
+                loss_value = float(losses["loss"].detach())
+                if not math.isfinite(loss_value):
+                    save_last(loss_value)
+                    raise TrainError(f"loss is {loss_value} at step {step} (last.pt saved); lower lr or check the data")
+                sps = (step - start_step) / max(time.perf_counter() - t_start, 1e-9)
+                progress.update(task, completed=step, loss=loss_value, sps=sps)
+                if opts.progress is not None and dist.main:
+                    opts.progress(step, total_steps)
+                last_step = step == total_steps
+                if dist.main and (step % cfg.val_every == 0 or last_step):
+                    entry = {"step": float(step), "loss": loss_value, "l1": float(losses["l1"].detach()),
+                             "kl": float(losses["kl"].detach())}
+                    if val_ds is not None:
+                        v = validate(model, val_ds, val_idx, cfg.batch_size, device, precision, cfg.kl_weight)
+                        entry.update({f"val_{k}": x for k, x in v.items()})
+                        improved = v["l1_zero"] < best_l1
+                        if improved:
+                            best_l1, best_step = v["l1_zero"], step
+                        history.append(entry)
+                        progress.update(task, val=f"{v['l1_zero']:.4f}" + (" *" if improved else ""))
+                        msg = (f"step {step}/{total_steps}  loss {loss_value:.4f}  val l1 {v['l1_zero']:.4f}"
+                               f"{' (best)' if improved else ''}  {sps:.2f} steps/s")
+                        if opts.quiet:
+                            say(msg, highlight=False)
+                        if improved:
+                            save_best(loss_value)
+                    else:
+                        history.append(entry)
+                if dist.main and (step % cfg.save_every == 0 or last_step):
+                    save_last(loss_value)
+            seconds = time.perf_counter() - t_start
+    finally:
+        if loader is not None:
+            loader.close()
     if dist.main:
         if saved_at != step:
             save_last(loss_value)

@@ -1,0 +1,264 @@
+"""The ACT inference runtimes (torch, OpenVINO fp32/bf16/int8), their cache, the rollout attributes,
+the worker-thread contract, and one-line refusals of files that are not checkpoints."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from squeezelab.agents.act import ov_runtime  # noqa: E402
+from squeezelab.agents.act.checkpoint import CheckpointError, load_checkpoint, save_checkpoint  # noqa: E402
+from squeezelab.agents.act.policy import ACTAgent, agent_options  # noqa: E402
+from squeezelab.agents.act.runtime import RuntimeSetupError  # noqa: E402
+from squeezelab.agents.base import Observation, TrialContext  # noqa: E402
+from squeezelab.cli import main  # noqa: E402
+from squeezelab.config import ACTConfig  # noqa: E402
+from squeezelab.episodes import list_episodes, read_episode  # noqa: E402
+from fakes.act import CAMERA, tiny_toml  # noqa: E402
+
+needs_ov = pytest.mark.skipif(not ov_runtime.available(), reason="the [openvino] extra is not installed")
+
+CTX = TrialContext(trial=0, bottle=0, p_rest=101325.0, p_init=101325.0, control_period=1 / 15, w_min=20.0,
+                   w_grasp=66.0)
+
+
+def _own_copy(act_ckpt: Path, tmp_path: Path) -> Path:
+    """A private copy of the session checkpoint (the OpenVINO cache is written beside it)."""
+    dst = tmp_path / "ckpt"
+    dst.mkdir()
+    shutil.copy(act_ckpt / "best.pt", dst / "best.pt")
+    return dst
+
+
+def _heldout(agent: ACTAgent) -> tuple[np.ndarray, np.ndarray]:
+    files = agent.meta["val_trials"]
+    images, states = ov_runtime.regulation_frames(files, 24, seed=3)
+    assert len(images) >= 8, "the fixture checkpoint has a validation trial"
+    return images, states
+
+
+# -- files that are not checkpoints: one line of our own, exit 2 ---------------------------
+
+
+class Foreign:
+    """A pickle that needs a class to load: ``weights_only=True`` must refuse it."""
+
+
+def _bad_files(tmp_path: Path, act_ckpt: Path) -> dict[str, Path]:
+    rng = np.random.default_rng(0)
+    files = {}
+    files["random bytes"] = tmp_path / "random.pt"
+    files["random bytes"].write_bytes(rng.integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    files["text"] = tmp_path / "notes.txt"
+    files["text"].write_text("this is a lab notebook, not a checkpoint\n" * 20)
+    whole = (act_ckpt / "best.pt").read_bytes()
+    files["truncated"] = tmp_path / "truncated.pt"
+    files["truncated"].write_bytes(whole[: len(whole) // 3])
+    files["empty"] = tmp_path / "empty.pt"
+    files["empty"].write_bytes(b"")
+    files["folder"] = tmp_path / "no_ckpt_here"
+    files["folder"].mkdir()
+    (files["folder"] / "readme.txt").write_text("x")
+    files["pickled object"] = tmp_path / "object.pt"
+    torch.save({"thing": Foreign()}, files["pickled object"])
+    files["other torch file"] = tmp_path / "other.pt"
+    torch.save({"weights": {"w": torch.zeros(3)}}, files["other torch file"])
+    return files
+
+
+def test_not_a_checkpoint_is_one_line_of_ours_exit_2(act_ckpt, tmp_path, capsys):
+    for what, path in _bad_files(tmp_path, act_ckpt).items():
+        code = main(["eval", "--checkpoint", str(path), "--trials", "1", "--out", str(tmp_path / "e"), "-q"])
+        err = capsys.readouterr().err.strip()
+        assert code == 2, what
+        assert len(err.splitlines()) == 1, (what, err)
+        assert str(path.name) in err, (what, err)
+        # our words, never PyTorch's (its weights_only and unpickler messages run to many lines)
+        for foreign in ("Weights only load failed", "UnpicklingError", "PytorchStreamReader", "Traceback",
+                        "invalid load key", "WeightsUnpickler"):
+            assert foreign not in err, (what, err)
+        assert not (tmp_path / "e").exists() or not list_episodes(tmp_path / "e")
+
+
+def test_reasons_name_what_is_wrong(act_ckpt, tmp_path):
+    files = _bad_files(tmp_path, act_ckpt)
+    expect = {"random bytes": "not a PyTorch file", "text": "text file", "truncated": "truncated",
+              "empty": "empty", "folder": "no best.pt", "pickled object": "weights_only=True",
+              "other torch file": "not a squeezelab ACT checkpoint"}
+    for what, path in files.items():
+        with pytest.raises(CheckpointError) as e:
+            load_checkpoint(path)
+        assert expect[what] in str(e.value), (what, str(e.value))
+
+
+def test_checkpoints_are_read_with_weights_only(act_ckpt, monkeypatch):
+    seen = {}
+    real = torch.load
+
+    def spy(*a, **kw):
+        seen.update(kw)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(torch, "load", spy)
+    load_checkpoint(act_ckpt)
+    assert seen.get("weights_only") is True
+
+
+# -- runtime choice and the fallback hint ----------------------------------------------------
+
+
+def test_without_openvino_auto_falls_back_to_torch_with_a_hint(act_ckpt, monkeypatch):
+    monkeypatch.setattr(ov_runtime, "available", lambda: False)
+    agent = ACTAgent.from_checkpoint(act_ckpt, runtime="auto")
+    assert agent.runtime == "torch" and agent.precision in ("fp32", "bf16")
+    assert "pip install 'squeezelab[openvino]'" in agent.runtime_note
+    assert len(agent.runtime_note.splitlines()) == 1
+    with pytest.raises(RuntimeSetupError, match=r"squeezelab\[openvino\]"):
+        ACTAgent.from_checkpoint(act_ckpt, runtime="openvino")
+    with pytest.raises(RuntimeSetupError, match="OpenVINO only"):
+        ACTAgent.from_checkpoint(act_ckpt, runtime="torch", precision="int8")
+
+
+def test_agent_options_follow_the_config():
+    opts = agent_options(ACTConfig(runtime="torch", inference_precision="bf16", threads=2))
+    assert opts["runtime"] == "torch" and opts["precision"] == "bf16" and opts["threads"] == 2
+    assert agent_options(ACTConfig())["precision"] == "auto"
+    assert agent_options(ACTConfig(precision="fp32"))["precision"] == "fp32"   # an explicit precision carries over
+
+
+def test_act_runs_off_the_loop_from_a_worker_thread(act_ckpt):
+    agent = ACTAgent.from_checkpoint(act_ckpt, precision="fp32")
+    assert ACTAgent.runs_off_loop is True
+    rng = np.random.default_rng(0)
+    obs = [Observation(t=k / 15, width=50.0 + k, tactile=rng.normal(0, 0.3, (4, 3)).astype(np.float32),
+                       pressure=float("nan"), image=rng.integers(0, 256, (*CAMERA, 3), dtype=np.uint8))
+           for k in range(6)]
+    agent.reset(CTX)
+    here = [agent.act(o) for o in obs]
+    got: list[float] = []
+    errors: list[BaseException] = []
+
+    def worker() -> None:
+        try:
+            agent.reset(CTX)
+            got.extend(agent.act(o) for o in obs)
+        except BaseException as e:  # noqa: BLE001
+            errors.append(e)
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join(60)
+    assert not errors and got == pytest.approx(here, abs=1e-6)
+    # calls from two threads at once are serialised, not interleaved
+    results: list[list[float]] = [[], []]
+
+    def hammer(i: int) -> None:
+        results[i].extend(agent.act(o) for o in obs)
+
+    threads = [threading.Thread(target=hammer, args=(i,)) for i in range(2)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(60)
+    assert results[0] == pytest.approx(here, abs=1e-6) and results[1] == pytest.approx(here, abs=1e-6)
+
+
+# -- OpenVINO ------------------------------------------------------------------------------
+
+
+@needs_ov
+@pytest.mark.parametrize("precision", ["fp32", "bf16", "int8"])
+def test_openvino_actions_match_torch_fp32_on_heldout_frames(act_ckpt, tmp_path, precision):
+    ck = _own_copy(act_ckpt, tmp_path)
+    ref = ACTAgent.from_checkpoint(ck, runtime="torch", precision="fp32")
+    fast = ACTAgent.from_checkpoint(ck, runtime="openvino", precision=precision, threads=2)
+    assert fast.runtime == "openvino" and fast.precision == precision, fast.runtime_note
+    images, states = _heldout(ref)
+    std = ref.model.action_std.numpy()
+    worst = 0.0
+    for im, s in zip(images, states):
+        a, b = ref.predict_chunk(im, s), fast.predict_chunk(im, s)
+        assert a.shape == b.shape == (10, 1)
+        worst = max(worst, float((np.abs(a - b) / std).max()))
+    assert worst <= ov_runtime.ACCURACY_TOL_STD, f"{precision}: {worst:.4f} action std"
+
+
+@needs_ov
+def test_openvino_graph_is_cached_beside_the_checkpoint_by_its_hash(act_ckpt, tmp_path):
+    ck = _own_copy(act_ckpt, tmp_path)
+    a1 = ACTAgent.from_checkpoint(ck, runtime="openvino", precision="int8")
+    cache = ck / ov_runtime.CACHE_DIR
+    files = sorted(p.name for p in cache.iterdir())
+    cid = load_checkpoint(ck).checkpoint_id
+    assert any(f.startswith(cid) and "-int8-" in f and f.endswith(".xml") for f in files), files
+    assert any(f.startswith(cid) and "-fp32-" in f and f.endswith(".bin") for f in files), files
+    assert not [f for f in files if f.endswith(".tmp")]
+    assert a1._ov.report is not None and a1._ov.report.calibration_frames > 0
+    assert a1._ov.report.max_err_std is not None and a1._ov.report.max_err_std <= ov_runtime.ACCURACY_TOL_STD
+    stamp = {p.name: p.stat().st_mtime_ns for p in cache.iterdir()}
+    a2 = ACTAgent.from_checkpoint(ck, runtime="openvino", precision="int8")       # loaded, not rebuilt
+    assert {p.name: p.stat().st_mtime_ns for p in cache.iterdir()} == stamp
+    rng = np.random.default_rng(5)
+    im, s = rng.integers(0, 256, (*CAMERA, 3), dtype=np.uint8), rng.normal(size=13).astype(np.float32)
+    assert np.array_equal(a1.predict_chunk(im, s), a2.predict_chunk(im, s))
+    # other weights, another key: an edited checkpoint never meets a stale graph
+    c = load_checkpoint(ck)
+    w = dict(c.weights)
+    w["action_head.bias"] = w["action_head.bias"] + 1.0
+    other = tmp_path / "other"
+    other.mkdir()
+    save_checkpoint(other / "best.pt", w, c.meta)
+    a3 = ACTAgent.from_checkpoint(other, runtime="openvino", precision="fp32")
+    assert not np.allclose(a3.predict_chunk(im, s), a1.predict_chunk(im, s), atol=1e-3)
+
+
+@needs_ov
+def test_int8_without_training_frames_falls_back_and_says_why(act_ckpt, tmp_path):
+    ck = _own_copy(act_ckpt, tmp_path)
+    c = load_checkpoint(ck)
+    meta = {**c.meta, "train_trials": [str(tmp_path / "gone.hdf5")], "val_trials": [], "datasets": []}
+    save_checkpoint(ck / "best.pt", c.weights, meta)
+    agent = ACTAgent.from_checkpoint(ck, runtime="openvino", precision="int8")
+    assert agent.runtime == "openvino" and agent.precision in ("bf16", "fp32")
+    assert "training" in agent.runtime_note and len(agent.runtime_note.splitlines()) == 1
+
+
+@needs_ov
+def test_eval_records_runtime_and_precision_in_every_trial(act_ckpt, tmp_path):
+    ck = _own_copy(act_ckpt, tmp_path)
+    cfg = tiny_toml(tmp_path / "tiny.toml", runtime="openvino", inference_precision="int8")
+    out = tmp_path / "eval"
+    assert main(["eval", "--checkpoint", str(ck), "--trials", "2", "--out", str(out), "--config", str(cfg),
+                 "-q"]) == 0
+    eps = [read_episode(p) for p in list_episodes(out)]
+    assert len(eps) == 2
+    for ep in eps:
+        assert ep.attrs["policy_runtime"] == "openvino"
+        assert ep.attrs["policy_precision"] == "int8"
+        assert "OpenVINO" in ep.attrs["policy_runtime_detail"]
+    cfg = tiny_toml(tmp_path / "torch.toml", runtime="torch", inference_precision="fp32")
+    out2 = tmp_path / "eval_torch"
+    assert main(["eval", "--checkpoint", str(ck), "--trials", "1", "--out", str(out2), "--config", str(cfg),
+                 "-q"]) == 0
+    ep = read_episode(list_episodes(out2)[0])
+    assert ep.attrs["policy_runtime"] == "torch" and ep.attrs["policy_precision"] == "fp32"
+
+
+@needs_ov
+def test_read_only_checkpoint_folder_still_runs(act_ckpt, tmp_path):
+    if os.geteuid() == 0:
+        pytest.skip("root ignores folder permissions")
+    ck = _own_copy(act_ckpt, tmp_path)
+    ck.chmod(0o555)
+    try:
+        agent = ACTAgent.from_checkpoint(ck, runtime="openvino", precision="fp32")
+        assert agent.runtime == "openvino"
+    finally:
+        ck.chmod(0o755)
