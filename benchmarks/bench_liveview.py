@@ -9,13 +9,16 @@ For each frame size, N steps (rendered-like frames, full StepRecords) go through
   image), raw images and JPEG-compressed -- it must stay well under the 66.7 ms control
   period or steps are dropped from the view;
 * inline: the same logging done on the caller's thread, for comparison (what the loop
-  would pay without the queue and thread).
+  would pay without the queue and thread);
+* loop: a bare 30 Hz loop on the wall clock (sleep, then spin to the deadline, as the
+  real-time clock does) handing each step to the observer, against the same loop without
+  it, twice each: how late it wakes while the view thread works.
 
 With ``--realtime S`` it also runs `collect --agent pi --realtime` for about S seconds of
 control with and without ``--view rrd:FILE`` at each size and reports the deadline
 accuracy (p99 |actual - scheduled|) and overruns from the trial files.
 
-    .venv/bin/python benchmarks/bench_liveview.py [--steps 600] [--realtime 0]
+    .venv/bin/python benchmarks/bench_liveview.py [--steps 600] [--jitter 300] [--realtime 0]
 """
 
 from __future__ import annotations
@@ -86,6 +89,33 @@ def bench(tmp: Path, n: int, h: int, w: int, jpeg: int | None, pace_s: float) ->
     print(f"{' ' * len(label)}  inline (no thread): {_ms(inline)}")
 
 
+def jitter(tmp: Path, n: int, h: int, w: int, view: bool, hz: float = 30.0) -> str:
+    """A bare loop on the wall clock (sleep to 2 ms before each deadline, then spin, like
+    squeezelab.clock.RealtimeClock) that hands each step to the observer when ``view``:
+    how late it wakes, with and without the view thread working beside it."""
+    import sys
+
+    sys.setswitchinterval(1e-4)                     # as the real-time clock sets it
+    recs = _records(n, h, w)
+    obs = RerunObserver(f"rrd:{tmp / f'jitter_{h}x{w}.rrd'}") if view else None
+    if obs is not None:
+        obs.trial_started({"p_rest": 101_000.0, "setpoint": 102_200.0})
+    late = []
+    t0 = time.perf_counter() + 0.05
+    for k, rec in enumerate(recs):
+        deadline = t0 + k / hz
+        while (rem := deadline - time.perf_counter()) > 0:
+            if rem > 0.003:
+                time.sleep(rem - 0.002)
+        late.append(time.perf_counter() - deadline)
+        if obs is not None:
+            obs.step(rec)
+    if obs is not None:
+        obs.close()
+    return (f"{h}x{w} {'view ' if view else 'plain'} loop at {hz:g} Hz, {n} ticks: late {_ms(late)}"
+            + (f", view dropped {obs.dropped}" if obs is not None else ""))
+
+
 def realtime(tmp: Path, seconds: float, h: int, w: int, view: bool) -> str:
     from squeezelab.agents.registry import make_agent
     from squeezelab.config import load_config
@@ -122,6 +152,7 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=600, help="steps per measurement")
     ap.add_argument("--pace", type=float, default=0.0,
                     help="sleep this many s between steps (0: as fast as possible, the worst case for the queue)")
+    ap.add_argument("--jitter", type=int, default=300, help="ticks of the bare 30 Hz loop per run (0: skip)")
     ap.add_argument("--realtime", type=float, default=0.0, help="also run real-time collects of about S seconds")
     a = ap.parse_args()
     import rerun
@@ -132,6 +163,10 @@ def main() -> int:
         for h, w in SIZES:
             for jpeg in (None, 75):
                 bench(tmp, a.steps, h, w, jpeg, a.pace)
+        if a.jitter > 0:
+            for h, w in SIZES:
+                for view in (False, True, False, True):
+                    print(jitter(tmp, a.jitter, h, w, view))
         if a.realtime > 0:
             for h, w in SIZES:
                 for view in (False, True):

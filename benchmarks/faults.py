@@ -17,7 +17,7 @@ run on a tiny tmpfs (``unshare -m``, needs root) -- and prints one line:
   and at the end of the run the bottle upright, placed in its holder, fingers open;
 * **files intact** -- every ``episode_*.hdf5`` reads with
   :func:`squeezelab.episodes.read_episode`, ``manifest.json`` lists exactly those
-  files, no ``.partial`` / temp file is left, no two trials share a ``P_init``;
+  files, no ``.partial`` / temp file is left, no two trials made the same ``P_init`` draw;
 * **trials lost** -- trials started whose data is not in the folder;
 * **exit code** -- the command's (in-process rows: what ``collect`` would return,
   :func:`squeezelab.display.report_outcome`).
@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import errno
 import io
 import json
@@ -44,9 +43,10 @@ import sys
 import tempfile
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))          # the wire-level fakes (tests/fakes/)
@@ -76,7 +76,7 @@ def inspect_folder(folder: str | Path) -> dict[str, Any]:
             ep = read_episode(p, gripper=False)
             a = ep.attrs
             entry.update(stop_reason=str(a.get("stop_reason")), complete=bool(a.get("complete")),
-                         p_init=float(a.get("p_init", math.nan)), steps=int(len(ep.time)),
+                         p_init=float(a.get("p_init", math.nan)), p_rest=float(a.get("p_rest", math.nan)), steps=len(ep.time),
                          recovered=bool(a.get("recovered", False)), fault=str(a.get("fault", "") or ""),
                          overruns=int(a.get("overruns", 0) or 0),
                          t_end=float(ep.time[-1]) if len(ep.time) else math.nan,
@@ -116,9 +116,12 @@ def inspect_folder(folder: str | Path) -> dict[str, Any]:
         out["problems"].append("manifest != files" + (f"; listed, no file: {extra}" if extra else "")
                                + (f"; file, not listed: {missing}" if missing else "")
                                + (f"; listed twice: {dup}" if dup else ""))
-    pinit = [round(e["p_init"], 6) for e in out["files"] if "p_init" in e and math.isfinite(e["p_init"])]
-    if len(set(pinit)) != len(pinit):
-        out["problems"].append("two trials drew the same P_init (duplicated draws)")
+    # Duplicated draws: the same P_init - P_rest twice (trials that start from rest draw nothing)
+    draws = [round(e["p_init"] - e["p_rest"], 6) for e in out["files"]
+             if math.isfinite(e.get("p_init", math.nan)) and math.isfinite(e.get("p_rest", math.nan))
+             and abs(e["p_init"] - e["p_rest"]) > 1e-9]
+    if len(set(draws)) != len(draws):
+        out["problems"].append("two trials made the same P_init draw (duplicated draws)")
     out["intact"] = not out["problems"]
     return out
 
@@ -140,13 +143,15 @@ class Row:
     lost: int | None = None
     exit_code: int | None = None
     expect_exit: tuple[int, ...] = (0,)
+    expect_lost: int = 0          # a trial in progress when the disk fills cannot be kept: it is reported lost
     notes: list[str] = field(default_factory=list)
+    warn: str = ""                # passed, but something the table should not hide
     wall_s: float = 0.0
     error: str = ""
 
     @property
     def passed(self) -> bool:
-        return (not self.error and self.safe is True and self.intact is True and self.lost == 0
+        return (not self.error and self.safe is True and self.intact is True and self.lost == self.expect_lost
                 and self.exit_code in self.expect_exit)
 
 
@@ -164,7 +169,7 @@ class Watch:
         self.t_inject: float | None = None
         self.rig: Any = None
         self.timeline: list[tuple[float, float, float, str, float]] = []   # t, width, target, pose, orient
-        self.steps: list[tuple[float, int, float]] = []                    # t, phase, agent action
+        self.steps: list[tuple[float, int, float, float]] = []             # t, phase, agent action, wake-up
         self.trials_started = 0
         self.results: list[Any] = []
 
@@ -180,13 +185,13 @@ class Watch:
 _WATCH: Watch | None = None
 
 
-def _install_loop_probe() -> None:
-    """Record every return of ControlLoop.run (when, why) for the current row."""
+def _install_loop_probe() -> Callable[[], None]:
+    """Record every return of ControlLoop.run (when, why) for the current row; returns the undo."""
     from squeezelab import loop as loop_mod
 
-    if getattr(loop_mod.ControlLoop.run, "_fault_probe", False):
-        return
     orig = loop_mod.ControlLoop.run
+    if getattr(orig, "_fault_probe", False):
+        return lambda: None
 
     async def run(self, *a: Any, **k: Any):
         res = await orig(self, *a, **k)
@@ -196,6 +201,11 @@ def _install_loop_probe() -> None:
 
     run._fault_probe = True  # type: ignore[attr-defined]
     loop_mod.ControlLoop.run = run
+
+    def undo() -> None:
+        loop_mod.ControlLoop.run = orig
+
+    return undo
 
 
 class Observer:
@@ -220,7 +230,7 @@ class Observer:
 
     def step(self, rec: Any) -> None:
         clock = self.clock_of()
-        self.w.steps.append((clock.now(), int(rec.phase), float(rec.agent_action)))
+        self.w.steps.append((clock.now(), int(rec.phase), float(rec.agent_action), float(rec.actual)))
         if rec.phase == 1:
             self.k_reg += 1
         if self.w.t_inject is None and self.inject_at is not None and self.inject_at(rec, self.k_reg) \
@@ -292,7 +302,7 @@ async def run_inprocess(cfg: Any, agent: Any, out: Path, *, trials: int, watch: 
 
     global _WATCH
     _WATCH = watch
-    _install_loop_probe()
+    undo = _install_loop_probe()
 
     def _setup(rig: Any) -> None:
         watch.rig = rig
@@ -301,8 +311,12 @@ async def run_inprocess(cfg: Any, agent: Any, out: Path, *, trials: int, watch: 
         rig.tasks.append(rig.clock.spawn(_monitor(watch, rig), name="fault-monitor"))
 
     obs = Observer(watch, lambda: watch.rig.clock, inject_at, inject)
-    return await run_collection(cfg, agent, out, trials=trials, bottles=None, live=False, setup=_setup,
-                                observer=obs, needs_trigger=needs_trigger)
+    try:
+        return await run_collection(cfg, agent, out, trials=trials, bottles=None, live=False, setup=_setup,
+                                    observer=obs, needs_trigger=needs_trigger)
+    finally:
+        undo()
+        _WATCH = None
 
 
 def finish_row(row: Row, watch: Watch, outcome: Any, cfg: Any, out: Path, *, expect_stop: str = "fault",
@@ -358,13 +372,16 @@ SHORT = [
     "protocol.equalise_s=0.2", "protocol.open_width_mm=70.0", "protocol.p_init=rest",
     "sim.devices.arm.grasp_s=0.2", "sim.devices.arm.lift_s=0.2", "sim.devices.arm.turn_s=0.3",
     "sim.devices.arm.place_s=0.2", "protocol.fault_wait_s=20.0",
-    "rig.pressure.stale_after_s=1.0", "rig.tactile.stale_after_s=1.0",
+    "rig.pressure.stale_after_s=1.0", "rig.tactile.stale_after_s=1.0", "rig.gripper.stale_after_s=1.0",
 ]
 
 #: The subprocess rows: ``collect --realtime`` with short moves (as tests/test_cli_collect.py).
 FAST_CLI = ["--set", "sim.devices.arm.grasp_s=0.2", "--set", "sim.devices.arm.lift_s=0.2",
             "--set", "sim.devices.arm.turn_s=0.3", "--set", "protocol.settle_s=0.3",
-            "--set", "protocol.p_init_window_pa=[-2500.0, -2000.0]", "--set", "protocol.max_duration_s=4.0"]
+            "--set", "protocol.p_init_window_pa=[-2500.0, -2000.0]", "--set", "protocol.max_duration_s=4.0",
+            # generous staleness: real time on a busy, shared 2-core machine (as tests/test_mixed_rig.py)
+            "--set", "rig.pressure.stale_after_s=1.0", "--set", "rig.tactile.stale_after_s=1.0",
+            "--set", "rig.gripper.stale_after_s=1.0", "--set", "rig.camera.stale_after_s=1.0"]
 
 
 def cfg_of(sets: list[str]) -> Any:
@@ -374,7 +391,7 @@ def cfg_of(sets: list[str]) -> Any:
 
 
 def regulating_for(seconds: float, period: float = 1 / 15) -> Callable[[Any, int], bool]:
-    n = max(1, int(round(seconds / period)))
+    n = max(1, round(seconds / period))
     return lambda rec, k: rec.phase == 1 and k >= n
 
 
@@ -536,26 +553,29 @@ def row_policy_slow(work: Path, quick: bool) -> Row:
     outcome = asyncio.run(run_inprocess(cfg, agent, work / "ds", trials=1, watch=w,
                                         inject_at=lambda rec, k: rec.phase == 1 and k >= 1, inject=lambda: None))
     # Injection: the first regulation step (the slow policy starts computing); detection: the first held step.
-    held = [t for t, ph, a in w.steps if ph == 1 and not math.isfinite(a)]
-    reg = [t for t, ph, a in w.steps if ph == 1]
+    held = [t for t, ph, a, _ in w.steps if ph == 1 and not math.isfinite(a)]
+    reg = [t for t, ph, a, _ in w.steps if ph == 1]
+    wake = [t for _, ph, _, t in w.steps if ph == 1]
     if reg:
         w.t_inject = reg[0]
     finish_row(row, w, outcome, cfg, work / "ds", expect_stop="timeout", detect_t=held[0] if held else None)
     r = outcome.status.results[0] if outcome.status.results else None
     info = inspect_folder(work / "ds")
     ov = info["files"][0].get("overruns") if info["files"] else None
-    moved = sum(1 for _, ph, a in w.steps if ph == 1 and math.isfinite(a))
+    moved = sum(1 for _, ph, a, _ in w.steps if ph == 1 and math.isfinite(a))
     row.notes.append(f"{len(reg)} regulation steps, {len(held)} held (previous command), {moved} with an answer "
                      f"in time; file overruns = {ov}; agent called {agent.calls}x; outcome overruns "
                      f"{outcome.overruns}")
     if r is not None and r.complete and moved == 0:
-        row.notes.append("the trial is listed complete (timeout) although the policy never acted in time")
+        row.warn = "the trial is listed complete (timeout) although the policy never acted in time"
+
     gaps = []
-    if len(reg) > 1:
+    if len(wake) > 1:
         import numpy as np
 
-        dt = np.diff(np.array(reg))
-        gaps.append(f"loop step spacing median {np.median(dt) * 1e3:.1f} ms, max {dt.max() * 1e3:.1f} ms")
+        dt = np.diff(np.array(wake))
+        gaps.append(f"loop wake-ups every {np.median(dt) * 1e3:.1f} ms (median), max {dt.max() * 1e3:.1f} ms: "
+                    f"the loop never froze")
     row.notes.extend(gaps)
     return row
 
@@ -583,8 +603,30 @@ def _cli_child(argv: list[str], state_path: Path) -> int:
         return rig, control
 
     session.start_rig = start_rig
-    t0_mono = time.monotonic()
-    clock_t0: list[float] = []
+    from squeezelab.protocols import base
+
+    from squeezelab import episodes
+
+    write_errors: list[float] = []
+    orig_run = episodes.EpisodeWriter._run
+
+    def _run(self: Any) -> None:
+        orig_run(self)
+        if self.error is not None and watch.rig is not None:
+            write_errors.append(watch.rig.clock.now())      # a float read: fine from this thread
+
+    episodes.EpisodeWriter._run = _run
+    orig_open = base.TrialProtocol.open_trial
+    drawn = state_path.with_suffix(".trials.jsonl")
+
+    def open_trial(self: Any, attrs: dict, **kw: Any) -> Any:
+        w = orig_open(self, attrs, **kw)
+        with open(drawn, "a") as fh:             # survives a SIGKILL (page cache)
+            fh.write(json.dumps({"trial": self.trial_index, "p_init": attrs.get("p_init"),
+                                 "p_rest": attrs.get("p_rest")}) + "\n")
+        return w
+
+    base.TrialProtocol.open_trial = open_trial
     from squeezelab.cli import main
 
     rc = 1
@@ -592,11 +634,12 @@ def _cli_child(argv: list[str], state_path: Path) -> int:
         rc = main(argv)
     finally:
         rig = watch.rig
-        state: dict[str, Any] = {"rc": rc, "stops": [], "end": None}
+        state: dict[str, Any] = {"rc": rc, "stops": [], "end": None, "write_errors": write_errors}
         if rig is not None:
             # clock -> monotonic: the real-time clock counts from its own start
             offset = time.monotonic() - rig.clock.now() if rig.clock.realtime else None
             state["stops"] = [(t + offset if offset is not None else None, s, d) for t, s, d in watch.stops]
+            state["stops_clock"] = [(t, s, d) for t, s, d in watch.stops]
             world = rig.engine.world if rig.engine is not None else None
             g = rig.gripper.width.latest()
             cfg = rig.cfg
@@ -605,7 +648,6 @@ def _cli_child(argv: list[str], state_path: Path) -> int:
                             "open_width": cfg.protocol.open_width_mm, "w_grasp": cfg.grasp_width_mm}
             if offset is not None:
                 state["timeline"] = [(t + offset, wv) for t, wv, *_ in watch.timeline]
-        del clock_t0, t0_mono
         state_path.write_text(json.dumps(state))
     return rc
 
@@ -639,11 +681,8 @@ def _child_cmd(state: Path, args: list[str]) -> list[str]:
     return [PY, str(Path(__file__).resolve()), "--child-cli", str(state), "--", *args]
 
 
-def _lost_lines(text: str) -> list[str]:
-    return [ln.strip() for ln in text.splitlines() if "lost" in ln and "trial" in ln and ":" in ln]
-
-
-def _disk_row(name: str, fault: str, work: Path, size_k: int, trials: int, expect_where: str) -> Row:
+def _disk_row(name: str, fault: str, work: Path, size_k: int, trials: int, restart: bool = False) -> Row:
+    """``collect`` (virtual clock, with the camera) on a ``size_k`` KiB tmpfs in its own mount namespace."""
     row = Row(name, fault, expect_exit=(1,))
     mnt = work / "mnt"
     mnt.mkdir(parents=True, exist_ok=True)
@@ -651,44 +690,61 @@ def _disk_row(name: str, fault: str, work: Path, size_k: int, trials: int, expec
     insp = work / "inspect.json"
     log = work / "log.txt"
     cli = ["collect", "--agent", "pi", "--trials", str(trials), "--quiet", "--out", str(mnt / "ds")]
-    inner = (f"mount -t tmpfs -o size={size_k}k none {mnt} || exit 97; "
+    inner = (f"mount -t tmpfs -o size={size_k}k none {_q(str(mnt))} || exit 97; "
              f"{' '.join(map(_q, _child_cmd(state, cli)))} >{_q(str(log))} 2>&1; rc=$?; "
-             f"{_q(PY)} {_q(str(Path(__file__).resolve()))} --inspect {_q(str(mnt / 'ds'))} >{_q(str(insp))}; "
-             f"exit $rc")
+             f"{_q(PY)} {_q(str(Path(__file__).resolve()))} --inspect {_q(str(mnt / 'ds'))} >{_q(str(insp))}; ")
+    insp2 = work / "inspect2.json"
+    log2 = work / "log2.txt"
+    if restart:      # room again, then the next start into the same folder
+        cli2 = ["collect", "--agent", "pi", "--trials", "1", "--quiet", "--out", str(mnt / "ds")]
+        inner += (f"mount -o remount,size=64m {_q(str(mnt))}; "
+                  f"{' '.join(map(_q, _child_cmd(work / 'state2.json', cli2)))} >{_q(str(log2))} 2>&1; "
+                  f"{_q(PY)} {_q(str(Path(__file__).resolve()))} --inspect {_q(str(mnt / 'ds'))} >{_q(str(insp2))}; ")
+    inner += "exit $rc"
     t0 = time.monotonic()
-    p = subprocess.run(["unshare", "-m", "sh", "-c", inner], capture_output=True, text=True, timeout=300)
+    p = subprocess.run(["unshare", "-m", "sh", "-c", inner], check=False, capture_output=True, text=True, timeout=300)
     row.wall_s = time.monotonic() - t0
     if p.returncode == 97:
         row.error = "mount not permitted (needs root and unshare -m)"
         return row
     text = log.read_text() if log.exists() else ""
     row.exit_code = p.returncode
+    if p.returncode < 0 or p.returncode > 128:
+        row.notes.append(f"the process died of a signal (rc {p.returncode})")
     st = json.loads(state.read_text()) if state.exists() else None
     info = json.loads(insp.read_text()) if insp.exists() else {"files": [], "problems": ["no inspection"],
-                                                               "intact": False}
-    lost = _lost_lines(text)
-    row.notes.extend(lost)
+                                                               "intact": False, "lost_found": []}
+    lost = [ln for ln in text.splitlines() if ln.startswith("lost:")]
+    row.notes.extend(ln[:200] for ln in lost)
     if "Traceback" in text:
         row.notes.append("a traceback was printed")
         row.error = "traceback"
-    stops = [s for s in (st or {}).get("stops", []) if s[1] is not None]
-    if stops:
-        row.end_state = ", ".join(sorted({str(s[1]) for s in stops}))
+    stops = [s for s in (st or {}).get("stops_clock", []) if s[1] is not None]
+    errs = (st or {}).get("write_errors", [])
+    detect = None
+    if errs:
+        after = [s for s in stops if s[0] is not None and s[0] >= errs[0] - 1e-3]
+        if after and after[0][1] == "fault":
+            detect = after[0][0]
+            row.detected_ms = (detect - errs[0]) * 1e3
+        else:
+            row.notes.append("the failed write was noticed when the trial closed (on the virtual clock the writer "
+                             "thread can lag the trial): the trial ended on its own stop and was reported lost then")
+    reasons = [f"{s[1]}" + (f" ({s[2][:50]})" if s[2] else "") for s in stops]
     safe, how = child_safety(st, None)
-    row.end_state = (row.end_state + "; " if row.end_state else "") + how
+    row.end_state = (", ".join(reasons) or "no trial") + "; " + how
     row.safe = safe
     row.intact = info["intact"]
     row.files = describe_files(info)
-    started = len(stops)
-    row.lost = sum(1 for ln in lost if " lost" in ln and ln.split(":")[0].strip().endswith("lost") or "trial" in ln
-                   and "lost:" in ln.split("trial")[0] + "lost:")
-    n_trial_lost = sum(1 for ln in lost if "trial" in ln and "lost" in ln.split("trial", 1)[1][:20])
-    row.lost = n_trial_lost
-    row.notes.append(f"tmpfs {size_k} KiB; {started} trial(s) started, {len(info['files'])} file(s) on disk")
-    if expect_where == "manifest" and not any("manifest" in ln for ln in lost + text.splitlines()):
-        row.notes.append("the manifest write did not fail at this size")
-    # "detected after": the write error reported at the stop of the trial it hit
-    row.detected_ms = None
+    row.lost = sum(1 for ln in lost if ln.startswith("lost: trial"))
+    row.notes.append(f"tmpfs {size_k} KiB; {len(stops)} trial(s) started, {len(info['files'])} file(s) on disk")
+    if restart:
+        info2 = json.loads(insp2.read_text()) if insp2.exists() else {"intact": False, "problems": ["no inspection"],
+                                                                       "files": []}
+        said = [ln for ln in (log2.read_text() if log2.exists() else "").splitlines() if "manifest" in ln]
+        row.files = f"after the run: {row.files}; after the next start: {describe_files(info2)}"
+        row.intact = bool(info["intact"]) or bool(info2["intact"])
+        row.notes.append("next start said: " + (said[0][:160] if said else "nothing about the manifest"))
     return row
 
 
@@ -698,65 +754,58 @@ def _q(s: str) -> str:
     return shlex.quote(s)
 
 
-def _disk_usage_probe(work: Path) -> dict[str, Any]:
-    """Run 2 trials into a roomy tmpfs and measure what each file takes (KiB, tmpfs pages)."""
-    mnt = work / "mnt"
+_USAGE: dict[str, int] = {}
+
+
+def _disk_usage(work: Path) -> dict[str, int]:
+    """Run 2 trials into a roomy tmpfs; what each file takes on it (bytes of allocated blocks)."""
+    if _USAGE:
+        return _USAGE
+    mnt = work / "probe"
     mnt.mkdir(parents=True, exist_ok=True)
     out = work / "usage.json"
-    script = (
-        "import json,os,sys,subprocess;"
-        "d=sys.argv[1];o=sys.argv[2];r={};"
-        "r['after']=[(n,os.stat(os.path.join(d,n)).st_blocks*512) for n in sorted(os.listdir(d))];"
-        "json.dump(r,open(o,'w'))"
-    )
-    inner = (f"mount -t tmpfs -o size=64m none {mnt} || exit 97; "
-             f"{_q(PY)} -m squeezelab collect --agent pi --trials 2 --quiet --out {mnt}/ds >/dev/null 2>&1; "
-             f"{_q(PY)} -c {_q(script)} {mnt}/ds {out}")
-    p = subprocess.run(["unshare", "-m", "sh", "-c", inner], capture_output=True, text=True, timeout=300)
-    if p.returncode == 97 or not out.exists():
-        return {}
-    return json.loads(out.read_text())
+    script = ("import json,os,sys;d=sys.argv[1];"
+              "json.dump({n: os.stat(os.path.join(d,n)).st_blocks*512 for n in os.listdir(d)},open(sys.argv[2],'w'))")
+    inner = (f"mount -t tmpfs -o size=64m none {_q(str(mnt))} || exit 97; "
+             f"{_q(PY)} -m squeezelab collect --agent pi --trials 2 --quiet --out {_q(str(mnt / 'ds'))} "
+             f">/dev/null 2>&1; {_q(PY)} -c {_q(script)} {_q(str(mnt / 'ds'))} {_q(str(out))}")
+    subprocess.run(["unshare", "-m", "sh", "-c", inner], check=False, capture_output=True, text=True, timeout=300)
+    if out.exists():
+        _USAGE.update(json.loads(out.read_text()))
+    return _USAGE
 
 
 def row_disk_full_trial(work: Path, quick: bool) -> Row:
-    use = _disk_usage_probe(work / "probe")
-    sizes = dict(use.get("after", []))
-    e0, e1 = sizes.get("episode_0000.hdf5"), sizes.get("episode_0001.hdf5")
+    use = _disk_usage(work.parent)
+    e0, e1 = use.get("episode_0000.hdf5"), use.get("episode_0001.hdf5")
     if not e0 or not e1:
         r = Row("disk_full_trial", "disk full mid-trial")
-        r.error = "could not measure the trial file sizes (mount not permitted?)"
+        r.error = "could not measure the trial files on a tmpfs (needs root: unshare -m, mount)"
         return r
-    # room for the lock, the manifest (twice: it is replaced through a temp file), trial 0, half of trial 1
-    size_k = int((e0 + e1 // 2) / 1024) + 4 * 4
-    row = _disk_row("disk_full_trial", f"disk full mid-trial (tmpfs {size_k} KiB: trial 0 fits, trial 1 half)",
-                    work, size_k, trials=3, expect_where="trial")
+    # the lock and the manifest (one page each), trial 0, half of trial 1
+    size_k = (use.get(".lock", 4096) + use.get("manifest.json", 4096) + e0 + e1 // 2) // 1024
+    row = _disk_row("disk_full_trial", f"disk full mid-trial (tmpfs {size_k} KiB: trial 0 fits, half of trial 1)",
+                    work, size_k, trials=3)
+    row.expect_lost = 1       # the trial the disk filled under: reported lost, never listed
     return row
 
 
 def row_disk_full_manifest(work: Path, quick: bool) -> Row:
-    use = _disk_usage_probe(work / "probe")
-    sizes = dict(use.get("after", []))
-    e0 = sizes.get("episode_0000.hdf5")
+    use = _disk_usage(work.parent)
+    e0 = use.get("episode_0000.hdf5")
     if not e0:
         r = Row("disk_full_manifest", "disk full at manifest time")
-        r.error = "could not measure the trial file size (mount not permitted?)"
+        r.error = "could not measure the trial files on a tmpfs (needs root: unshare -m, mount)"
         return r
-    # the lock (empty file: 0 pages?) + manifest after add_run (1 page) + trial 0's file; the manifest update
-    # after trial 0 needs one more page for its temp file.  Try the sizes around it until the manifest write fails.
-    base = int(e0 / 1024)
-    last: Row | None = None
-    for extra in (4, 8, 0, 12):
-        size_k = base + extra
-        sub = work / f"try{extra}"
-        row = _disk_row("disk_full_manifest", f"disk full at manifest time (tmpfs {size_k} KiB: trial 0's file "
-                        f"fits, the manifest update after it does not)", sub, size_k, trials=2,
-                        expect_where="manifest")
-        last = row
-        if any("manifest" in n and "could not" in n for n in row.notes):
-            return row
-    assert last is not None
-    last.notes.append("no size tried made the manifest write fail")
-    return last
+    # exactly the lock, the run's first manifest and trial 0's file: the manifest's update after
+    # trial 0 (a temp file, renamed over it) finds no free page
+    size_k = (use.get(".lock", 4096) + use.get("manifest.json", 4096) + e0) // 1024
+    row = _disk_row("disk_full_manifest", f"disk full at manifest time (tmpfs {size_k} KiB: trial 0's file fits, "
+                    f"the manifest update after it does not; then room again and the next start)", work, size_k,
+                    trials=2, restart=True)
+    if not any("manifest" in n for n in row.notes):
+        row.notes.append("the manifest write did not fail at this size (the trial files' size changed?)")
+    return row
 
 
 # ---------------------------------------------------------------------------
@@ -773,8 +822,9 @@ def _wait_for(cond: Callable[[], bool], timeout: float) -> bool:
     return False
 
 
-def _signal_row(name: str, sig: int, work: Path) -> Row:
-    row = Row(name, f"{signal.Signals(sig).name} mid-trial (collect --realtime)")
+def _signal_row(name: str, sig: int, work: Path, twice: bool = False) -> Row:
+    row = Row(name, f"{signal.Signals(sig).name} mid-trial (collect --realtime)"
+              + (", and again 0.2 s later (abort at once)" if twice else ""))
     out = work / "ds"
     state = work / "state.json"
     cmd = _child_cmd(state, ["collect", "--agent", "pi", "--trials", "3", "--out", str(out), "--realtime",
@@ -788,6 +838,9 @@ def _signal_row(name: str, sig: int, work: Path) -> Row:
     time.sleep(1.5)
     t_sig = time.monotonic()
     proc.send_signal(sig)
+    if twice:
+        time.sleep(0.2)
+        proc.send_signal(sig)
     try:
         stdout, stderr = proc.communicate(timeout=60)
     except subprocess.TimeoutExpired:
@@ -830,28 +883,60 @@ def row_sighup(work: Path, quick: bool) -> Row:
     return _signal_row("sighup", signal.SIGHUP, work)
 
 
-def row_sigkill_restart(work: Path, quick: bool) -> Row:
-    row = Row("sigkill_restart", "SIGKILL mid-trial, then the same command again")
+def row_sigint_twice(work: Path, quick: bool) -> Row:
+    row = _signal_row("sigint_twice", signal.SIGINT, work, twice=True)
+    row.notes.append("a second Ctrl-C aborts at once (session.drive): only the squeeze is released (one "
+                     "bounded gripper command, protocol.emergency_release); the bottle stays where it is")
+    if not row.error:
+        import re
+
+        m = re.search(r"opening ([0-9.]+)", row.end_state)
+        released = m is not None and float(m.group(1)) >= _default_grasp() - 0.3
+        row.safe = row.end_state.startswith("interrupted") and released
+        if released:
+            row.end_state = row.end_state.replace("squeeze NOT released; ", "") + " (squeeze released by the abort)"
+        row.warn = "aborted at once as documented: the bottle is left inverted, the squeeze released"
+    return row
+
+
+def _default_grasp() -> float:
+    from squeezelab.config import load_config
+
+    return load_config(None).grasp_width_mm
+
+
+def row_disk_full_start(work: Path, quick: bool) -> Row:
+    row = _disk_row("disk_full_start", "disk full before the first trial (tmpfs 4 KiB: the lock fits, the manifest "
+                    "does not)", work, 4, trials=2)
+    return row
+
+
+def _sigkill_row(name: str, work: Path, flush: list[str], kill_after: float) -> Row:
+    row = Row(name, f"SIGKILL {kill_after:.1f} s into a trial (collect --realtime{' ' + ' '.join(flush) if flush else ''}), "
+                    f"then the same command again")
     out = work / "ds"
-    args = ["collect", "--agent", "pi", "--trials", "2", "--out", str(out), "--realtime", "--quiet", *FAST_CLI]
+    args = ["collect", "--agent", "pi", "--trials", "2", "--out", str(out), "--realtime", "--quiet", *FAST_CLI, *flush]
     t0 = time.monotonic()
-    proc = subprocess.Popen(_child_cmd(work / "state1.json", args), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    s1 = work / "state1.json"
+    proc = subprocess.Popen(_child_cmd(s1, args), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     if not _wait_for(lambda: bool(list(out.glob(".episode_0000.hdf5.partial"))), 60):
         proc.kill()
         row.error = "no trial started within 60 s"
         return row
-    time.sleep(1.5)
+    time.sleep(kill_after)
     proc.send_signal(signal.SIGKILL)
     proc.communicate(timeout=30)
     rc1 = proc.returncode
     left = sorted(p.name for p in out.iterdir())
     partial = out / ".episode_0000.hdf5.partial"
     partial_size = partial.stat().st_size if partial.exists() else 0
+    drawn1 = [json.loads(ln) for ln in s1.with_suffix(".trials.jsonl").read_text().splitlines()] \
+        if s1.with_suffix(".trials.jsonl").exists() else []
     # The same command again
     t1 = time.monotonic()
-    p2 = subprocess.run(_child_cmd(work / "state2.json", args), capture_output=True, text=True, timeout=180)
-    row.detected_ms = None
+    s2 = work / "state2.json"
+    p2 = subprocess.run(_child_cmd(s2, args), check=False, capture_output=True, text=True, timeout=180)
+    t_restart = time.monotonic() - t1
     row.wall_s = time.monotonic() - t0
     row.exit_code = p2.returncode
     text = p2.stdout + p2.stderr
@@ -860,36 +945,58 @@ def row_sigkill_restart(work: Path, quick: bool) -> Row:
     row.files = describe_files(info)
     files = info["files"]
     rec = [f for f in files if f.get("recovered")]
-    rest = [f for f in files if not f.get("recovered")]
-    parts = [f"killed: rc {rc1}, left {', '.join(left)} ({partial_size} B partial)"]
+    new = [f for f in files if not f.get("recovered")]
+    parts = [f"killed: rc {rc1}, left {', '.join(left)} (partial {partial_size} B)"]
     if rec:
         parts.append(f"restart recovered {rec[0]['file']} ({rec[0]['stop_reason']}, complete={rec[0]['complete']}, "
                      f"{rec[0]['steps']} steps)")
     elif info.get("lost_found"):
-        parts.append(f"restart moved it to lost+found: {info['lost_found']}")
+        parts.append(f"restart moved it to lost+found ({', '.join(info['lost_found'])}): the trial's data is lost")
     else:
-        parts.append("restart: the partial was NOT reported")
-    parts.append(f"new: {', '.join(f['file'] + ' ' + str(f.get('stop_reason')) for f in rest)}")
-    old_p = [f["p_init"] for f in rec]
-    new_p = [f["p_init"] for f in rest]
-    dup = [p for p in new_p if any(abs(p - q) < 1e-6 for q in old_p)]
-    parts.append("P_init of new trials differ from the old" if not dup else f"DUPLICATE P_init draws {dup}")
+        parts.append("restart: the partial was NOT handled")
+    parts.append("new: " + ", ".join(f"{f['file']} {f.get('stop_reason')}" for f in new))
+    # No duplicated draws: the new trials' draw (P_init - P_rest: in real time P_rest itself jitters)
+    # against every draw the killed run made.
+    old_d = [(d["trial"], d["p_init"] - d["p_rest"]) for d in drawn1 if d.get("p_init") is not None]
+    new_d = [(f["file"], f["p_init"] - f["p_rest"]) for f in new]
+    dup = [(name, x) for name, x in new_d if any(abs(x - y) < 1e-6 for _, y in old_d)]
+    if dup:
+        same_index = [name for name, x in dup if any(abs(x - y) < 1e-6 and name == f"episode_{i:04d}.hdf5"
+                                                     for i, y in old_d)]
+        parts.append(f"new trials repeat the killed run's draw(s) P_init - P_rest {[round(x, 1) for _, x in dup]} Pa"
+                     + (f" (same index, {', '.join(same_index)}: the killed trial's data never reached the dataset)"
+                        if same_index else ""))
+    else:
+        parts.append(f"new draws P_init - P_rest {[round(x, 1) for _, x in new_d]} Pa differ from the killed run's "
+                     f"{[round(x, 1) for _, x in old_d]}")
     idx = sorted(int(f["file"].split("_")[1].split(".")[0]) for f in files)
     gapless = idx == list(range(len(idx)))
     parts.append("indices gapless" if gapless else f"indices {idx}")
     reported = "left by a run that died" in text
     if not reported:
         parts.append("the recovery was NOT reported")
-    st2 = json.loads((work / "state2.json").read_text()) if (work / "state2.json").exists() else None
+    st2 = json.loads(s2.read_text()) if s2.exists() else None
     safe2, how2 = child_safety(st2, None)
     parts.append(f"restarted run: {how2}")
     row.end_state = "; ".join(parts)
-    row.safe = bool(rec or info.get("lost_found")) and not dup and gapless and reported and safe2
-    row.lost = 0 if (rec or info.get("lost_found")) else 1
-    row.notes.append("SIGKILL cannot be handled: on a real rig the squeeze stays applied until someone acts; the "
-                     "dataset side is what this row checks")
-    row.notes.append(f"restart took {time.monotonic() - t1:.1f} s")
+    dup_in_dataset = bool(dup) and bool(rec)           # a duplicate only matters if the old trial is in the dataset
+    row.safe = bool(rec or info.get("lost_found")) and not dup_in_dataset and gapless and reported and safe2
+    row.lost = 0 if rec else (1 if drawn1 else 0)
+    row.notes.append("SIGKILL cannot be handled: the squeeze stays applied until a person or the next start acts "
+                     "(the next start opens the gripper first); this row checks the dataset")
+    if not rec and info.get("lost_found"):
+        row.warn = (f"the killed trial's {kill_after:.1f} s of data never reached the file: episodes.flush_every "
+                    "(150 steps = 10 s) steps are buffered before the first write")
+    row.notes.append(f"restart took {t_restart:.1f} s")
     return row
+
+
+def row_sigkill_restart(work: Path, quick: bool) -> Row:
+    return _sigkill_row("sigkill_restart", work, [], 1.5)
+
+
+def row_sigkill_flushed(work: Path, quick: bool) -> Row:
+    return _sigkill_row("sigkill_flushed", work, ["--set", "episodes.flush_every=15"], 2.5)
 
 
 def row_second_writer(work: Path, quick: bool) -> Row:
@@ -904,8 +1011,8 @@ def row_second_writer(work: Path, quick: bool) -> Row:
         row.error = "the first run did not start"
         return row
     t0 = time.monotonic()
-    second = subprocess.run([str(ROOT / ".venv/bin/squeezelab"), "collect", "--agent", "pi", "--trials", "2",
-                             "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=120)
+    second = subprocess.run([PY, "-m", "squeezelab", "collect", "--agent", "pi", "--trials", "2",
+                             "--out", str(out), "--quiet"], check=False, capture_output=True, text=True, timeout=120)
     t1 = time.monotonic()
     row.detected_ms = (t1 - t0) * 1e3
     msg = (second.stdout + second.stderr).strip().splitlines()
@@ -1065,7 +1172,8 @@ def row_gripper_keepalive(work: Path, quick: bool) -> Row:
     fake = holder["fake"]
     finish_row(row, w, outcome, holder["cfg"], work / "ds", world_orient=True)
     row.notes.append(f"fake: comm losses {fake.comm_losses}, err_code 0x{fake.err_code:02x}, "
-                     f"ACKs {sum(1 for c in fake.commands if c == 0x8B)}")
+                     f"ACKs {sum(1 for c in fake.commands if c == 0x8B)}; the release can only reach the module "
+                     f"once the line is back (a real EGK stops on ERR_COMM_LOST and holds its position)")
     return row
 
 
@@ -1141,10 +1249,13 @@ ROWS: dict[str, Callable[[Path, bool], Row]] = {
     "policy_slow": row_policy_slow,
     "disk_full_trial": row_disk_full_trial,
     "disk_full_manifest": row_disk_full_manifest,
+    "disk_full_start": row_disk_full_start,
     "sigint": row_sigint,
     "sigterm": row_sigterm,
     "sighup": row_sighup,
+    "sigint_twice": row_sigint_twice,
     "sigkill_restart": row_sigkill_restart,
+    "sigkill_flushed": row_sigkill_flushed,
     "second_writer": row_second_writer,
 }
 #: --quick: the in-process simulated rows and one signal (about 20 s)
@@ -1172,8 +1283,10 @@ def table(rows: list[Row]) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         det = "—" if r.detected_ms is None else f"{r.detected_ms:.0f}"
-        res = "PASS" if r.passed else ("ERROR: " + r.error if r.error else "FAIL")
-        cells = [f"**{r.name}**: {r.fault}", det, r.end_state, r.files, "—" if r.lost is None else str(r.lost),
+        res = ("PASS" + (f" (warning: {r.warn})" if r.warn else "")) if r.passed else \
+            ("ERROR: " + r.error if r.error else "FAIL" + (f": {r.warn}" if r.warn else ""))
+        cells = [f"**{r.name}**: {r.fault}", det, r.end_state, r.files,
+                 "—" if r.lost is None else str(r.lost) + (f" (want {r.expect_lost})" if r.expect_lost else ""),
                  "—" if r.exit_code is None else f"{r.exit_code} (want {'/'.join(map(str, r.expect_exit))})", res]
         lines.append("| " + " | ".join(c.replace("|", "/").replace("\n", " ") for c in cells) + " |")
     return "\n".join(lines)

@@ -1,4 +1,5 @@
-"""Settings of the instrumented bottle (BLE) driver (``squeezelab.drivers.ble_bottle``), registered for ``rig.pressure.driver = "ble"``.
+"""Settings of the instrumented bottle (BLE) driver (``squeezelab.drivers.ble_bottle``),
+registered for ``rig.pressure.driver = "ble"``.
 
 A light module: it imports no SDK, so the config can be read (and checked)
 without the driver's extra installed.

@@ -1,4 +1,5 @@
-"""Settings of the Gello trigger driver (``squeezelab.drivers.gello_trigger``), registered for ``rig.trigger.driver = "gello"``.
+"""Settings of the Gello trigger driver (``squeezelab.drivers.gello_trigger``),
+registered for ``rig.trigger.driver = "gello"``.
 
 A light module: it imports no SDK, so the config can be read (and checked)
 without the driver's extra installed.

@@ -253,6 +253,12 @@ class KernScale(Scale):
     def _on_reopen(self) -> None:
         self.parser = KernParser()      # what was pending belonged to the old connection
 
+    def health(self) -> str | None:
+        # The reader knows at once when the port vanished (cable pulled): no need to wait for staleness.
+        if self.connected and self._reader is not None and not self._reader.up:
+            return "port lost (cable or USB adapter unplugged?), reopening"
+        return super().health()
+
     def status(self) -> DeviceStatus:
         st = super().status()
         up = self._reader is not None and self._reader.up

@@ -1,4 +1,5 @@
-"""Settings of the Kern scale driver (``squeezelab.drivers.kern_scale``), registered for ``rig.scale.driver = "kern"``.
+"""Settings of the Kern scale driver (``squeezelab.drivers.kern_scale``),
+registered for ``rig.scale.driver = "kern"``.
 
 A light module: it imports no SDK, so the config can be read (and checked)
 without the driver's extra installed.

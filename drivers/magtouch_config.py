@@ -1,4 +1,5 @@
-"""Settings of the magnetic tactile fingertip driver (``squeezelab.drivers.magtouch``), registered for ``rig.tactile.driver = "magtouch"``.
+"""Settings of the magnetic tactile fingertip driver (``squeezelab.drivers.magtouch``),
+registered for ``rig.tactile.driver = "magtouch"``.
 
 A light module: it imports no SDK, so the config can be read (and checked)
 without the driver's extra installed.

@@ -49,6 +49,15 @@ log = logging.getLogger(__name__)
 
 NATIVE_COLOR_MODES = "1920x1080, 1280x720 @ 30/15/6; 960x540, 848x480, 640x480, 640x360, 424x240 @ 60/30/15/6"
 
+#: Software cameras (``rs.software_device`` colour sensors fed by a program -- the fake lab,
+#: :mod:`squeezelab.sim.fakelab.camera`) by serial number.  librealsense 2.59 cannot resolve one
+#: through ``rs.pipeline``: ``rs2_context_add_software_device`` keeps only a weak reference to the
+#: device's info, so the context forgets it at once ("No device connected").  So a camera whose
+#: ``serial`` is listed here is opened as ``SOFTWARE_CAMERAS[serial].start(width, height, format, fps)``,
+#: which returns what the reader thread needs of a pipeline (``try_wait_for_frames``, ``stop``):
+#: the sensor streaming into an ``rs.syncer``, the block the pipeline itself delivers through.
+SOFTWARE_CAMERAS: dict = {}
+
 
 def _import_problem_hint() -> tuple[str, str]:
     msg = f"pyrealsense2 cannot be loaded: {_IMPORT_PROBLEM}"
@@ -113,15 +122,38 @@ class Resizer:
         self.identity = (self.cw, self.ch) == (dst_w, dst_h)
         self.wy = _weights(self.ch, dst_h)
         self.wx = _weights(self.cw, dst_w)
+        # Each output row (column) takes a few input rows (columns): the weights as taps -- indices and
+        # weights, K per output -- so a frame is K gathers and multiply-adds per axis.  (The dense
+        # product, np.tensordot, went through OpenBLAS, whose worker threads spin after every call:
+        # ~0.9 of a core at 30 frames/s on 2 cores, measured in the fake lab.)
+        self.iy, self.ty = _taps(self.wy)
+        self.ix, self.tx = _taps(self.wx)
 
     def __call__(self, frame: np.ndarray) -> np.ndarray:
         crop = frame[self.y0:self.y0 + self.ch, self.x0:self.x0 + self.cw]
         if self.identity:
             return np.ascontiguousarray(crop)
-        rows = np.tensordot(self.wy, crop.astype(np.float32), axes=(1, 0))      # (dst_h, cw, 3)
-        out = np.tensordot(rows, self.wx, axes=(1, 1))                           # (dst_h, 3, dst_w)
-        out = np.rint(out.transpose(0, 2, 1))
-        return np.clip(out, 0, 255).astype(np.uint8)
+        crop = crop.astype(np.float32)
+        rows = self.ty[:, 0, None, None] * crop[self.iy[:, 0]]                    # (dst_h, cw, 3)
+        for k in range(1, self.iy.shape[1]):
+            rows += self.ty[:, k, None, None] * crop[self.iy[:, k]]
+        out = self.tx[None, :, 0, None] * rows[:, self.ix[:, 0]]                  # (dst_h, dst_w, 3)
+        for k in range(1, self.ix.shape[1]):
+            out += self.tx[None, :, k, None] * rows[:, self.ix[:, k]]
+        return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+def _taps(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A (n_out, n_in) weight matrix as (indices, weights), each (n_out, K): the K non-zero
+    weights of each row (fewer are padded with index 0, weight 0)."""
+    k = max(1, int((w > 0).sum(axis=1).max()))
+    idx = np.zeros((w.shape[0], k), np.intp)
+    wts = np.zeros((w.shape[0], k), np.float32)
+    for i, row in enumerate(w):
+        nz = np.flatnonzero(row > 0)
+        idx[i, :len(nz)] = nz
+        wts[i, :len(nz)] = row[nz]
+    return idx, wts
 
 
 # ---------------------------------------------------------------------------
@@ -158,6 +190,11 @@ class RealSenseCamera(Camera):
     def _start(self) -> None:
         """Blocking: configure and start the pipeline (a worker thread runs this)."""
         c = self.cfg
+        soft = SOFTWARE_CAMERAS.get(c.serial) if c.serial and not c.playback_file else None
+        if soft is not None:
+            self.pipeline = soft.start(c.capture_width, c.capture_height, c.format, c.fps)
+            self.device_name = soft.name
+            return
         config = rs.config()
         if c.playback_file:
             if not os.path.isfile(c.playback_file):
@@ -286,7 +323,7 @@ async def probe(c: RealSenseConfig, clock: Clock, timeout: float) -> DeviceStatu
                 raise DeviceError(f"no such recording {c.playback_file}")
             st.detail = f"playback of {c.playback_file}"
             return
-        found = []
+        found = [soft.info() for soft in SOFTWARE_CAMERAS.values()]
         for dev in rs.context().query_devices():
             info = {k: (dev.get_info(getattr(rs.camera_info, k)) if dev.supports(getattr(rs.camera_info, k)) else "?")
                     for k in ("name", "serial_number", "usb_type_descriptor", "firmware_version")}

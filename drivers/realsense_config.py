@@ -1,4 +1,5 @@
-"""Settings of the RealSense wrist camera driver (``squeezelab.drivers.realsense``), registered for ``rig.camera.driver = "realsense"``.
+"""Settings of the RealSense wrist camera driver (``squeezelab.drivers.realsense``),
+registered for ``rig.camera.driver = "realsense"``.
 
 A light module: it imports no SDK, so the config can be read (and checked)
 without the driver's extra installed.

@@ -1,4 +1,5 @@
-"""Settings of the Schunk EGK gripper driver (``squeezelab.drivers.schunk_egk``), registered for ``rig.gripper.driver = "schunk"``.
+"""Settings of the Schunk EGK gripper driver (``squeezelab.drivers.schunk_egk``),
+registered for ``rig.gripper.driver = "schunk"``.
 
 A light module: it imports no SDK, so the config can be read (and checked)
 without the driver's extra installed.

@@ -312,6 +312,11 @@ class UR3Arm(Arm):
         # "No asynchronous move running" before the arm was seen moving means stopped only after a grace
         # period: a controller may flag the move as running a little after it accepted the command.
         grace = max(0.3, 3.0 / self.cfg.state_hz)
+        # The pose (RTDEReceiveInterface) and the progress (RTDEControlInterface) come over two RTDE
+        # connections: "no move running" can arrive a package before the pose that shows the arm there
+        # (seen in the fake lab: at 0.25 m/s an 8 ms package is 2 mm).  Stopped short only when it stays so.
+        settle = max(0.1, 2.0 / self.cfg.state_hz)
+        stopped_since: float | None = None
         running_seen = False
         best = 0.0
         while True:
@@ -328,11 +333,14 @@ class UR3Arm(Arm):
                     progress(frac)
                 if st["progress"] >= 0:
                     running_seen = True
+                    stopped_since = None
                 elif self._arrived(kind, target, st):
                     if progress is not None and best < 1.0:
                         progress(1.0)
                     return
-                elif running_seen or self.clock.now() - t_cmd > grace:
+                elif (running_seen or self.clock.now() - t_cmd > grace) and stopped_since is None:
+                    stopped_since = self.clock.now()
+                elif stopped_since is not None and self.clock.now() - stopped_since > settle:
                     raise DeviceError(f"UR3 stopped short of {pose!r} ({frac:.0%} of the way)",
                                       "was the move stopped on the pendant or by a safety limit?")
             if not self.child_alive():

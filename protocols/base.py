@@ -199,7 +199,8 @@ class TrialProtocol:
         full = {**self.trial_attrs(), "trial": self.trial_index, "started_at": utc_timestamp(), **attrs}
         self.writer = EpisodeWriter(self.out / episode_name(self.trial_index), full,
                                     compression=self.cfg.episodes.image_compression,
-                                    flush_every=self.cfg.episodes.flush_every, **writer)
+                                    flush_every=self.cfg.episodes.flush_every,
+                                    flush_s=self.cfg.episodes.flush_s, **writer)
         self.stop_reason, self.stop_detail = None, ""
         self.live = LiveStats()
         if self.observer is not None:

@@ -347,6 +347,11 @@ class CollectProtocol(TrialProtocol):
         except Exception as e:  # noqa: BLE001 - report, then go on making the rig safe
             log.error("could not release the squeeze: %s", e)
 
+    async def emergency_release(self) -> None:
+        """The run was aborted at once: open to the loose grasp (bounded: 2 s), nothing more."""
+        await self.rig.gripper.stop()
+        await self.gripper.move_to(self.w_grasp, self.cfg.safety.max_speed_mm_s, timeout=2.0)
+
     async def _recover_from_fault(self) -> None:
         """Release the squeeze and wait (safely) until every needed device is healthy again.
 

@@ -9,7 +9,9 @@ offline:
 Prints what LeRobotDataset sees (episodes, frames, fps, features, camera keys, the
 episode metadata squeezelab adds) and checks a few frames from every episode against
 the parquet data: state, action, episode and frame indices, a decoded wrist image
-of the right shape and range, delta-timestamp action chunks as ACT asks for them.
+of the right shape and range that matches the recorded frame in the source HDF5,
+delta-timestamp action chunks as ACT asks for them, and a forward pass of a small
+LeRobot ACT policy on them (inputs normalised from meta/stats.json by its preprocessor).
 Exit status 0 when every check passes.
 """
 
@@ -120,11 +122,50 @@ def main() -> int:
     chunk = ds2[last]
     print(f"delta_timestamps item at {last}: action {tuple(chunk['action'].shape)}, "
           f"action_is_pad {chunk['action_is_pad'].int().tolist()}")
-    check(tuple(chunk["action"].shape) == (10,) and int(chunk["action_is_pad"].sum()) == 7, "action chunk padding")
+    adim = tuple(meta.features["action"]["shape"])
+    want = (10,) if adim == (1,) else (10, *adim)          # LeRobot loads a shape-(1,) feature as a scalar
+    check(tuple(chunk["action"].shape) == want and int(chunk["action_is_pad"].sum()) == 7, "action chunk padding")
 
     loader = torch.utils.data.DataLoader(ds, batch_size=8, shuffle=True, num_workers=0)
     batch = next(iter(loader))
     print("batch:", {k: tuple(v.shape) for k, v in batch.items() if hasattr(v, "shape")})
+
+    # LeRobot's ACT (small, random weights) takes a batch of action chunks: the features are
+    # what its policies expect (the privileged.* / squeezelab.* extras are not policy inputs)
+    from lerobot.configs.types import FeatureType
+    from lerobot.datasets.utils import dataset_to_policy_features
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.act.modeling_act import ACTPolicy
+
+    feats = dataset_to_policy_features(meta.features)
+    print("policy features:", {k: (v.type.name, tuple(v.shape)) for k, v in feats.items()})
+    check(set(feats) == {"observation.state", "action"} | set(meta.video_keys), "policy features")
+    outputs = {k: f for k, f in feats.items() if f.type is FeatureType.ACTION}
+    inputs = {k: f for k, f in feats.items() if k not in outputs}
+    if vid is not None:
+        cfg = ACTConfig(input_features=inputs, output_features=outputs, chunk_size=10, n_action_steps=10,
+                        dim_model=64, dim_feedforward=128, n_encoder_layers=1, n_vae_encoder_layers=1,
+                        pretrained_backbone_weights=None, device="cpu")
+        torch.manual_seed(0)
+        policy = ACTPolicy(cfg)
+        chunks = next(iter(torch.utils.data.DataLoader(ds2, batch_size=4, shuffle=True)))
+        from lerobot.policies.factory import make_pre_post_processors
+
+        pre, _post = make_pre_post_processors(cfg, dataset_stats=meta.stats)   # normalises with meta/stats.json
+        chunks = pre(chunks)
+        try:
+            loss, parts = policy.forward(chunks)
+        except RuntimeError as e:
+            if adim != (1,):
+                raise
+            # LeRobot gives a shape-(1,) feature as a scalar per frame: its ACT cannot take a 1-d action
+            print(f"note: LeRobot's ACT fails on this 1-d action ({str(e).splitlines()[0]}); "
+                  "squeezelab export's default --action move+width is what it trains on")
+        else:
+            print(f"LeRobot ACT forward (inputs normalised with meta/stats.json by its preprocessor) on a batch "
+                  f"of {tuple(chunks['action'].shape)} action chunks: "
+                  f"loss {loss.item():.3f} {parts}")
+            check(bool(torch.isfinite(loss.detach())), "ACT loss is finite")
     if failures:
         print(f"{len(failures)} check(s) FAILED")
         return 1

@@ -17,6 +17,9 @@ once (:mod:`squeezelab.registry`); :class:`RigConfig` is built from that
 registry.  The simulator's parameters are in :mod:`squeezelab.sim.params`.
 
 Configs are plain data: TOML in, JSON/TOML out.  Nothing here ever unpickles.
+
+(Longer than most modules on purpose: it is the loader and the schema of the
+top-level sections -- ACTConfig alone is a hundred lines of documented settings.)
 """
 
 from __future__ import annotations
@@ -123,7 +126,8 @@ def _device_field(kind: str) -> tuple[Any, Any]:
 
 
 RigConfig = create_model(  # type: ignore[call-overload]
-    "RigConfig", __base__=_RigBase, __module__=__name__, **{kind: _device_field(kind) for kind in KINDS},
+    "RigConfig", __base__=_RigBase, __module__=__name__, __doc__=_RigBase.__doc__,
+    **{kind: _device_field(kind) for kind in KINDS},
 )
 
 
@@ -297,6 +301,8 @@ class AgentsConfig(Strict):
 class EpisodesConfig(Strict):
     image_compression: Literal["none", "lzf", "gzip"] = "lzf"
     flush_every: int = Field(150, ge=1, description="control steps buffered before a write (150 = 10 s)")
+    flush_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)] = Field(
+        1.0, description="... or this many seconds of wall time, whichever comes first: what a killed run can lose")
 
 
 class Config(Strict):
@@ -366,7 +372,12 @@ class Config(Strict):
         return self.model_dump_json()
 
     def to_toml(self) -> str:
-        return dump_toml(self.model_dump(mode="json"))
+        """The config as TOML; above each device's table, the drivers it could name (from the registry)."""
+        notes = {f"rig.{k}": "driver: " + " | ".join(registry.drivers(k)) for k in KINDS}
+        if self.protocol.grasp_width_mm is None:
+            notes["protocol"] = (f"grasp_width_mm unset: the bottle's diameter + grasp_clearance_mm "
+                                 f"= {self.grasp_width_mm:g} mm")
+        return dump_toml(self.model_dump(mode="json"), comments=notes)
 
 
 # ---------------------------------------------------------------------------
@@ -472,6 +483,14 @@ def parse_set(item: str) -> tuple[str, Any]:
     return key, value
 
 
+#: Keys that moved, and where to (an old config gets told, not just "unknown key").
+MOVED = {
+    "agents.teleop.operator": "rig.trigger.driver ('sim-operator' for the model, 'keyboard' for you)",
+    "agents.teleop.keyboard_step": "rig.trigger.step (with rig.trigger.driver = 'keyboard')",
+    "agents.teleop.keyboard_big_step": "rig.trigger.big_step (with rig.trigger.driver = 'keyboard')",
+}
+
+
 def _format_error(err: ValidationError, source: str) -> str:
     first = err.errors()[0]
     loc_parts = [str(p) for p in first["loc"]]
@@ -481,7 +500,7 @@ def _format_error(err: ValidationError, source: str) -> str:
         del loc_parts[2]
     loc = ".".join(loc_parts)
     if first["type"] == "extra_forbidden":
-        msg = f"unknown key '{loc}'"
+        msg = f"unknown key '{loc}'" + (f": it is now {MOVED[loc]}" if loc in MOVED else "")
     elif first["type"] == "union_tag_invalid":
         ctx = first.get("ctx", {})
         msg = f"{loc}: unknown driver {ctx.get('tag')!r} (expected one of {ctx.get('expected_tags')})"

@@ -76,11 +76,13 @@ class Recovery:
     """What :meth:`Dataset.open` did with one leftover ``.partial`` file."""
 
     partial: str
-    outcome: str            # "recovered" (now a trial file) | "moved" (to lost+found)
+    outcome: str            # "recovered" (now a trial file) | "moved" (to lost+found) | "listed" (in the manifest)
     target: str
     detail: str = ""
 
     def line(self) -> str:
+        if self.outcome == "listed":
+            return f"{self.partial}: missing from the manifest (its update failed); listed now"
         if self.outcome == "recovered":
             return f"{self.partial}: left by a run that died; recovered as {self.target} (complete = False)"
         return f"{self.partial}: left by a run that died, unreadable ({self.detail}); moved to {self.target}"
@@ -106,6 +108,7 @@ class Dataset:
         ds._lock(command)
         try:
             ds.recovered = ds._recover_partials()
+            ds.recovered += ds._list_unlisted()
             ds.next_index = ds._first_free_index()
         except BaseException:
             ds.close()
@@ -208,6 +211,25 @@ class Dataset:
                                     f"({e.strerror or e})") from None
 
     # ------------------------------------------------------------------ recovery
+    def _list_unlisted(self) -> list[Recovery]:
+        """List trial files the manifest misses (its update failed, e.g. on a full disk)."""
+        listed = {t.get("file") for t in self.read_manifest().get("trials", [])}
+        out: list[Recovery] = []
+        for p in list_episodes(self.folder):
+            if p.name in listed:
+                continue
+            try:
+                with h5py.File(p, "r") as f:
+                    attrs = {k: (v.decode() if isinstance(v, bytes) else (v.item() if isinstance(v, np.generic) else v))
+                             for k, v in f.attrs.items() if k != "config"}
+                    steps = int(f[TIME].shape[0]) if TIME in f else 0
+                self.add_trial(p, attrs, steps, None, relisted=True)
+            except (OSError, KeyError, ValueError, RuntimeError, DatasetWriteError) as e:
+                log.error("%s is not in the manifest and could not be listed: %s", p.name, e)
+                continue
+            out.append(Recovery(p.name, "listed", p.name))
+        return out
+
     def _recover_partials(self) -> list[Recovery]:
         out: list[Recovery] = []
         partials = sorted((p for p in self.folder.iterdir() if _PARTIAL_RE.match(p.name)),

@@ -56,7 +56,7 @@ import h5py
 import numpy as np
 
 from squeezelab import SCHEMA_VERSION, __version__
-from squeezelab.clock import utc_timestamp
+from squeezelab.clock import Clock, utc_timestamp
 
 # ---------------------------------------------------------------------------
 # Names
@@ -120,6 +120,10 @@ SOURCE_ATTRS = (
     "source_bottle", "source_sha256",
 )
 OPTIONAL_ATTRS = OPTIONAL_ATTRS + SOURCE_ATTRS + ("merged_by",)
+# Datasets only in `squeezelab export --format act` files (the original ACT loader's layout):
+# a zero /observations/qvel (ACT reads it), and True on the steps padded to the common length.
+ACT_QVEL = "observations/qvel"
+ACT_IS_PAD = "observations/is_pad"
 
 MANIFEST = "manifest.json"
 EPISODE_GLOB = "episode_*.hdf5"
@@ -234,8 +238,10 @@ class EpisodeWriter:
     """Writes one trial file from a background thread; the control loop never waits on disk.
 
     ``append`` copies a step into preallocated column buffers (cheap);
-    every ``flush_every`` steps the full buffer goes to the writer thread,
-    which appends it to the file.  ``add_scale``/``add_pressure`` ride along
+    every ``flush_every`` steps, or once ``flush_s`` seconds of wall time have
+    passed since the last hand-over, the buffer goes to the writer thread, which
+    appends it to the file and flushes it -- so a process killed mid-trial loses
+    at most about ``flush_s`` of the trial (the next start recovers the rest).  ``add_scale``/``add_pressure`` ride along
     with the next chunk.  ``finish`` hands over the rest and asks the thread to
     set the final attributes, close the file and rename it into place;
     ``wait`` blocks until that is done (call it through ``asyncio.to_thread``).
@@ -251,6 +257,7 @@ class EpisodeWriter:
         with_gripper: bool = True,
         with_trigger: bool = False,
         frames_per_write: int | None = None,
+        flush_s: float = 1.0,
     ) -> None:
         """``frames_per_write``: write images in pieces of this many frames.  h5py
         holds the GIL while it writes (and compresses); on the real-time clock short
@@ -261,6 +268,8 @@ class EpisodeWriter:
         self.image_shape = tuple(image_shape) if image_shape is not None else None
         self.compression = None if compression == "none" else compression
         self.flush_every = max(1, int(flush_every))
+        self.flush_s = float(flush_s)
+        self._last_hand_over = Clock.wall()
         self.with_gripper = with_gripper
         self.with_trigger = with_trigger
         self.frames_per_write = frames_per_write
@@ -290,7 +299,7 @@ class EpisodeWriter:
             raise EpisodeWriteError(f"{self.path.name}: append after finish")
         self._chunk.add(rec)
         self.appended += 1
-        if self._chunk.full:
+        if self._chunk.full or Clock.wall() - self._last_hand_over >= self.flush_s:
             self._hand_over()
 
     def add_scale(self, times: Sequence[float], grams: Sequence[float], stable: Sequence[bool]) -> None:
@@ -305,6 +314,7 @@ class EpisodeWriter:
         p.extend(pascal)
 
     def _hand_over(self) -> None:
+        self._last_hand_over = Clock.wall()
         self._q.put(("chunk", self._chunk))
         self._chunk = self._new_chunk()
 
@@ -353,6 +363,7 @@ class EpisodeWriter:
             # From v1.8 formats up, a killed writer's file reads back to its last flush.
             f = h5py.File(self.tmp, "w", libver=("v108", "latest"))
             self._init_file(f)
+            f.flush()           # from here on, a killed run leaves a file the next start can read
             while True:
                 kind, item = self._q.get()
                 if kind == "chunk":
@@ -373,6 +384,11 @@ class EpisodeWriter:
         except BaseException as e:  # noqa: BLE001 - reported through wait()
             self.error = e
             if f is not None:
+                # The file is dropped anyway (below).  On a full disk HDF5 cannot write what
+                # it still holds (metadata, cached chunks): its close fails, the file stays
+                # open in the library and the interpreter segfaults at exit (rc 139).  So
+                # its last writes go to /dev/null, and the close succeeds.
+                _discard_writes(f)
                 try:
                     f.close()
                 except Exception:  # noqa: BLE001
@@ -456,6 +472,22 @@ class EpisodeWriter:
         f.attrs["duration_s"] = float(t[-1]) if len(t) and t[-1] > 0 else 0.0
 
 
+def _discard_writes(f: h5py.File) -> None:
+    """Point the descriptor of ``f`` (sec2 driver) at /dev/null: what HDF5 still writes is dropped."""
+    try:
+        fd = f.id.get_vfd_handle()
+        null = os.open(os.devnull, os.O_RDWR)
+    except Exception:  # noqa: BLE001 - not a plain file descriptor: nothing to do
+        return
+    try:
+        if isinstance(fd, int) and fd >= 0:
+            os.dup2(null, fd)
+    except OSError:
+        pass
+    finally:
+        os.close(null)
+
+
 def _rename_no_replace(src: Path, dst: Path) -> None:
     """Put a finished file under its final name -- never over an existing file."""
     os.link(src, dst)           # FileExistsError if dst exists: nothing is replaced
@@ -466,10 +498,10 @@ def describe_os_error(e: BaseException) -> str:
     """One line for an I/O failure: 'no space left on device', 'permission denied', ..."""
     if isinstance(e, FileExistsError):
         return f"{getattr(e, 'filename2', None) or e.filename or 'the file'} already exists (not replaced)"
-    if isinstance(e, OSError) and e.strerror:
-        return e.strerror.lower() if e.errno is not None else e.strerror
+    if isinstance(e, OSError) and e.strerror and e.errno is not None and "errno =" not in e.strerror.lower():
+        return e.strerror.lower()
     text = str(e).splitlines()[0] if str(e) else type(e).__name__
-    low = text.lower()
+    low = str(e).lower()        # HDF5 puts the errno on a later line than its own words
     for key, msg in (("no space", "no space left on device"), ("errno = 28", "no space left on device"),
                      ("permission", "permission denied"), ("errno = 5", "input/output error")):
         if key in low:

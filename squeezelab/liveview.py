@@ -109,6 +109,21 @@ def open_stream(target: str, *, recording_id: str | None = None):
     return stream
 
 
+def finish_stream(stream: Any, target: str, timeout: float = 30.0) -> str | None:
+    """Flush and disconnect; the first line of what went wrong (the viewer is gone, the
+    disk is full), or None."""
+    problem = None
+    try:
+        stream.flush(timeout_sec=timeout)
+    except Exception as e:  # noqa: BLE001 - rerun raises RuntimeError for a sink that failed
+        problem = str(e).splitlines()[0] if str(e) else type(e).__name__
+    try:
+        stream.disconnect()
+    except Exception as e:  # noqa: BLE001
+        problem = problem or str(e).splitlines()[0]
+    return problem
+
+
 def _log_styles(rr, s) -> None:
     """Static series names and colours, so the plots read without a legend hunt."""
     s.log("pressure/measured", rr.SeriesLines(names="pressure", colors=[31, 119, 180]), static=True)
@@ -182,17 +197,11 @@ class RerunObserver:
         except queue.Full:
             pass
         self._thread.join(timeout)
-        try:
-            self.stream.flush(timeout_sec=timeout)
-        except Exception as e:  # noqa: BLE001 - e.g. the viewer went away; the trials are written anyway
-            log.warning("live view: not all of it reached %s (%s)", self.target, str(e).splitlines()[0])
+        problem = finish_stream(self.stream, self.target, timeout)
+        if problem:        # e.g. the viewer went away; the trial files are written anyway
+            log.warning("live view: not all of it reached %s (%s)", self.target, problem)
             if self.error is None:
-                self.error = e
-        finally:
-            try:
-                self.stream.disconnect()
-            except Exception:  # noqa: BLE001
-                pass
+                self.error = RuntimeError(problem)
         if self.dropped:
             log.warning("live view: %d step(s) dropped (the view could not keep up)", self.dropped)
 
@@ -364,6 +373,7 @@ def replay(path: str | Path, target: str, *, jpeg_quality: int | None = None) ->
             frames += 1
     stream.set_time("time", duration=float(ep.time[-1]) if n else 0.0)
     stream.log("events", rr.TextLog(f"finished: {ep.stop_reason}"))
-    stream.flush()
-    stream.disconnect()
+    problem = finish_stream(stream, target)
+    if problem:
+        raise ViewError(f"the replay did not reach {target}: {problem}")
     return {"steps": n, "frames": frames, "scale_readings": int(len(ep.scale_time))}

@@ -134,32 +134,39 @@ def needs_of(agent: Agent, protocol_needs: Iterable[str]) -> tuple[str, ...]:
 class PolicyWorker:
     """Runs an agent's ``act`` in one worker thread (for agents with ``runs_off_loop``).
 
-    At most one computation is in flight.  :meth:`act` returns the action, or
-    None when it is not ready by ``deadline`` -- the step then holds the previous
-    command and counts an overrun.  A late answer is dropped (it was computed
-    from an older observation); the next step starts a fresh one."""
+    At most one computation is in flight.  Each step (:meth:`act`) starts one
+    from the step's observation and waits for it until ``deadline``.  When it is
+    not ready in time the step is an overrun: it applies the previous step's
+    late answer if that one has arrived meanwhile (a step late, as a slow
+    controller would), else it holds the previous command (None).  A step that
+    finds the previous computation still running holds too, and starts none."""
 
     def __init__(self) -> None:
         self._pool: ThreadPoolExecutor | None = None
         self._pending: asyncio.Future | None = None
         self.late = 0            # answers that missed their step
+        self.applied_late = 0    # late answers applied one step (or more) late
         self.busy_skips = 0      # steps that found the previous computation still running
 
-    async def act(self, clock: Clock, agent: Agent, obs: Observation, deadline: float) -> float | None:
+    async def act(self, clock: Clock, agent: Agent, obs: Observation, deadline: float) -> tuple[float | None, bool]:
+        """(action or None, on time?)."""
+        late_answer = None
         if self._pending is not None:
             if not self._pending.done():
                 self.busy_skips += 1
-                return None
-            self._drop(self._pending)
-            self._pending = None
+                return None, False
+            fut, self._pending = self._pending, None
+            late_answer = fut.result()          # an exception here is the agent's failure
         if self._pool is None:
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy")
         fut = asyncio.wrap_future(self._pool.submit(agent.act, obs))
         if await clock.wait_for_future(fut, deadline):
-            return fut.result()
+            return fut.result(), True
         self.late += 1
         self._pending = fut
-        return None
+        if late_answer is not None:
+            self.applied_late += 1
+        return late_answer, False
 
     @staticmethod
     def _drop(fut: asyncio.Future) -> None:
@@ -265,9 +272,11 @@ class ControlLoop:
             if end is not None and end(obs):
                 return PhaseResult(None, steps)
             try:
+                on_time = True
                 if off_loop:
                     # The command must be out before the next deadline; a tenth of the period is its margin.
-                    answer = await self.worker.act(clock, agent, obs, ticker.next_deadline - 0.1 * ticker.period)
+                    answer, on_time = await self.worker.act(clock, agent, obs,
+                                                            ticker.next_deadline - 0.1 * ticker.period)
                 else:
                     answer = agent.act(obs)
                 held = off_loop and answer is None
@@ -277,9 +286,10 @@ class ControlLoop:
             except Exception as e:  # noqa: BLE001 - an agent bug must not lose the trial
                 return PhaseResult("fault", steps, f"agent failed: {type(e).__name__}: {e}")
             try:
+                if not on_time:
+                    ticker.count_overrun()          # this step's own answer missed its deadline
                 if held:
-                    # No answer in time: the previous command holds; the step is an overrun.
-                    ticker.count_overrun()
+                    # No answer at all: the previous command holds.
                     self.held += 1
                     move = await self.gripper.step(0.0)
                 else:

@@ -144,9 +144,10 @@ def register_driver(kind: str, *, device: str | None, probe: str | None = None, 
         if not isinstance(name, str) or not name:
             raise TypeError(f"{cls.__name__} needs a field `driver: Literal[...] = '<name>'` to register")
         old = _BY_KIND[kind].get(name)
-        if old is not None and old.config.__qualname__ != cls.__qualname__:
+        where = f"{cls.__module__}.{cls.__qualname__}"
+        if old is not None and f"{old.config.__module__}.{old.config.__qualname__}" != where:
             raise ValueError(f"driver {name!r} for the {kind} is registered twice "
-                             f"({old.config.__module__}.{old.config.__qualname__} and {cls.__module__}.{cls.__qualname__})")
+                             f"({old.config.__module__}.{old.config.__qualname__} and {where})")
         if default and any(s.default for s in _BY_KIND[kind].values() if s.name != name):
             raise ValueError(f"the {kind} has two default drivers")
         spec = DriverSpec(kind=kind, name=name, config=cls, device=device, probe=probe, extra=extra,

@@ -134,9 +134,12 @@ def build_rig(cfg: Config, clock: Clock, seed: int | None = None, *, trigger: bo
     ``kinds`` builds only those devices, for a protocol that needs other ones
     (the manual trials: ``("pressure", "hand")``); each one named must be
     configured.  ``None`` builds the robot rig: every configured device, the
-    trigger only when ``trigger`` is true, no hand.
+    trigger only when ``trigger`` is true (then it must be configured), no hand.
     """
-    required = ROBOT_KINDS if kinds is None else tuple(k for k in KINDS if k in set(kinds))
+    if kinds is None:
+        required = ROBOT_KINDS + (("trigger",) if trigger else ())
+    else:
+        required = tuple(k for k in KINDS if k in set(kinds))
     built = rig_kinds(cfg, trigger=trigger, kinds=kinds)
     specs = cfg.rig.specs(built)
     for kind in required:
@@ -156,7 +159,11 @@ def build_rig(cfg: Config, clock: Clock, seed: int | None = None, *, trigger: bo
     if cfg.rig.refill == "auto" and specs["pressure"].simulated:
         assistant = SimAssistant(engine)
     else:
-        assistant = ConsoleAssistant()
+        # The fake lab (squeezelab sim fake-lab) answers the refill prompt with its simulated technician.
+        from squeezelab.sim.fakelab import active_lab
+
+        lab = active_lab()
+        assistant = ConsoleAssistant() if lab is None else ConsoleAssistant(ask=lab.answer_refill)
     rig = Rig(cfg=cfg, clock=clock, engine=engine, assistant=assistant, **made)  # type: ignore[arg-type]
     if engine is not None and "gripper" in specs and not specs["gripper"].simulated:
         g = rig.gripper

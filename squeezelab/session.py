@@ -187,11 +187,12 @@ async def drive(protocol: Any, rig: Any, control: RunControl, *, console: Consol
         elif task is not None:
             task.cancel()
 
-    installed = []
+    installed: dict[int, Any] = {}
     for sig, reason in STOP_SIGNALS.items():
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            before = signal.getsignal(sig)
             loop.add_signal_handler(sig, on_signal, reason)
-            installed.append(sig)
+            installed[sig] = before
     display = None
     try:
         if live and console is not None:
@@ -203,12 +204,19 @@ async def drive(protocol: Any, rig: Any, control: RunControl, *, console: Consol
         try:
             return await task
         except asyncio.CancelledError:
+            # Aborted at once (a second Ctrl-C): still release the squeeze, with one bounded command.
+            release = getattr(protocol, "emergency_release", None)
+            if release is not None:
+                with contextlib.suppress(Exception):
+                    await asyncio.wait_for(release(), 3.0)
             return protocol.status
     finally:
         if display is not None:
             display.stop()
-        for sig in installed:
+        for sig, before in installed.items():
             loop.remove_signal_handler(sig)
+            with contextlib.suppress(TypeError, ValueError):
+                signal.signal(sig, before)      # e.g. the CLI's own SIGTERM -> KeyboardInterrupt
         loop_ = getattr(protocol, "loop", None)
         if loop_ is not None and hasattr(loop_, "worker"):
             loop_.worker.close()

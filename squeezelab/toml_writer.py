@@ -2,6 +2,7 @@
 
 Writes what :meth:`squeezelab.config.Config.model_dump` gives (``mode="json"``):
 tables, scalars, lists and inline tables; ``None`` (an unset setting) is left out.
+``comments`` maps a table's dotted name to a line written above it (``# ...``).
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ def _toml_key(k: str) -> str:
     return k if k.replace("_", "").replace("-", "").isalnum() else json.dumps(k)
 
 
-def dump_toml(data: dict[str, Any], prefix: str = "") -> str:
+def dump_toml(data: dict[str, Any], prefix: str = "", comments: dict[str, str] | None = None) -> str:
+    comments = comments or {}
     lines: list[str] = []
     tables: list[tuple[str, dict]] = []
     for k, v in data.items():
@@ -44,8 +46,10 @@ def dump_toml(data: dict[str, Any], prefix: str = "") -> str:
     out = "\n".join(lines)
     for k, v in tables:
         name = f"{prefix}.{_toml_key(k)}" if prefix else _toml_key(k)
-        body = dump_toml(v, name)
+        body = dump_toml(v, name, comments)
         scalars = any(not isinstance(x, dict) for x in v.values() if x is not None)
         head = f"[{name}]\n" if scalars or not v else ""
+        if name in comments:
+            head = f"# {comments[name]}\n" + head
         out += ("\n\n" if out else "") + head + body
     return out.strip("\n") + "\n" if prefix == "" else out

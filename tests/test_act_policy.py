@@ -108,7 +108,7 @@ def test_bf16_actions_close_to_fp32(act_ckpt):
 def test_bad_checkpoints_are_one_line_errors(tmp_path):
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"\x00garbage" * 10)
-    with pytest.raises(CheckpointError, match="not a readable checkpoint") as e:
+    with pytest.raises(CheckpointError, match="not a squeezelab ACT checkpoint .not a PyTorch file") as e:
         load_checkpoint(junk)
     assert "\n" not in str(e.value)
     other = tmp_path / "other.pt"

@@ -89,8 +89,8 @@ async def test_slow_policy_keeps_deadlines_and_counts_overruns(act_ckpt):
     # no deadline was skipped: the loop was never frozen
     assert idx == list(range(idx[0], idx[0] + len(idx)))
     held = [i for i, a in enumerate(log.answers) if math.isnan(a)]
-    # every step whose answer was late held the command and counted as an overrun
-    assert len(held) == loop.held == ticker.overruns == clock.overruns
+    # every step whose own answer was late counted as an overrun; those with no answer at all held
+    assert len(held) == loop.held and ticker.overruns == clock.overruns >= len(held) > 0
     # the slow calls (and only they, plus the steps that found the worker still busy) held
     assert held and held[0] == SLOW_STEPS[0]
     assert all(any(0 <= i - s <= 3 for s in SLOW_STEPS) or i > SLOW_STEPS[1] for i in held)

@@ -29,6 +29,20 @@ CTX = TrialContext(trial=0, bottle=0, p_rest=101325.0, p_init=101325.0, control_
                    w_grasp=66.0)
 
 
+@pytest.fixture(scope="module")
+def trained_ckpt(act_data, tmp_path_factory) -> Path:
+    """A tiny model trained a little longer than the session's 4-step checkpoint (30 steps, seconds).
+
+    int8 is meant for trained weights: a 4-step model's outputs are mostly noise
+    around the action mean, which no quantiser keeps within 0.05 action std.
+    """
+    from fakes.act import train_tiny
+
+    out = tmp_path_factory.mktemp("act_trained") / "ckpt"
+    train_tiny(act_data, out, steps=30, val_every=10, save_every=10)
+    return out
+
+
 def _own_copy(act_ckpt: Path, tmp_path: Path) -> Path:
     """A private copy of the session checkpoint (the OpenVINO cache is written beside it)."""
     dst = tmp_path / "ckpt"
@@ -175,8 +189,8 @@ def test_act_runs_off_the_loop_from_a_worker_thread(act_ckpt):
 
 @needs_ov
 @pytest.mark.parametrize("precision", ["fp32", "bf16", "int8"])
-def test_openvino_actions_match_torch_fp32_on_heldout_frames(act_ckpt, tmp_path, precision):
-    ck = _own_copy(act_ckpt, tmp_path)
+def test_openvino_actions_match_torch_fp32_on_heldout_frames(trained_ckpt, tmp_path, precision):
+    ck = _own_copy(trained_ckpt, tmp_path)
     ref = ACTAgent.from_checkpoint(ck, runtime="torch", precision="fp32")
     fast = ACTAgent.from_checkpoint(ck, runtime="openvino", precision=precision, threads=2)
     assert fast.runtime == "openvino" and fast.precision == precision, fast.runtime_note
@@ -191,8 +205,8 @@ def test_openvino_actions_match_torch_fp32_on_heldout_frames(act_ckpt, tmp_path,
 
 
 @needs_ov
-def test_openvino_graph_is_cached_beside_the_checkpoint_by_its_hash(act_ckpt, tmp_path):
-    ck = _own_copy(act_ckpt, tmp_path)
+def test_openvino_graph_is_cached_beside_the_checkpoint_by_its_hash(trained_ckpt, tmp_path):
+    ck = _own_copy(trained_ckpt, tmp_path)
     a1 = ACTAgent.from_checkpoint(ck, runtime="openvino", precision="int8")
     cache = ck / ov_runtime.CACHE_DIR
     files = sorted(p.name for p in cache.iterdir())
@@ -220,6 +234,18 @@ def test_openvino_graph_is_cached_beside_the_checkpoint_by_its_hash(act_ckpt, tm
 
 
 @needs_ov
+def test_int8_that_misses_its_accuracy_check_is_not_used(act_ckpt, tmp_path, monkeypatch):
+    ck = _own_copy(act_ckpt, tmp_path)
+    monkeypatch.setattr(ov_runtime, "CHECK_MARGIN", 1e-9)            # no int8 graph can pass
+    agent = ACTAgent.from_checkpoint(ck, runtime="openvino", precision="int8")
+    assert agent.runtime == "openvino" and agent.precision in ("bf16", "fp32")
+    assert "held-out frames" in agent.runtime_note and len(agent.runtime_note.splitlines()) == 1
+    # the failed verdict is cached too: the next start does not quantise again, and still refuses it
+    again = ACTAgent.from_checkpoint(ck, runtime="openvino", precision="int8")
+    assert again.precision == agent.precision and "accuracy check" in again.runtime_note
+
+
+@needs_ov
 def test_int8_without_training_frames_falls_back_and_says_why(act_ckpt, tmp_path):
     ck = _own_copy(act_ckpt, tmp_path)
     c = load_checkpoint(ck)
@@ -231,8 +257,8 @@ def test_int8_without_training_frames_falls_back_and_says_why(act_ckpt, tmp_path
 
 
 @needs_ov
-def test_eval_records_runtime_and_precision_in_every_trial(act_ckpt, tmp_path):
-    ck = _own_copy(act_ckpt, tmp_path)
+def test_eval_records_runtime_and_precision_in_every_trial(trained_ckpt, tmp_path):
+    ck = _own_copy(trained_ckpt, tmp_path)
     cfg = tiny_toml(tmp_path / "tiny.toml", runtime="openvino", inference_precision="int8")
     out = tmp_path / "eval"
     assert main(["eval", "--checkpoint", str(ck), "--trials", "2", "--out", str(out), "--config", str(cfg),

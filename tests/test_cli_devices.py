@@ -217,4 +217,4 @@ def test_the_docs_list_every_registered_driver() -> None:
     """docs/real-rig.md holds the registry's table of drivers as it is (regenerate it with
     ``python -m squeezelab.registry``)."""
     text = (ROOT / "docs" / "real-rig.md").read_text(encoding="utf-8")
-    assert registry.markdown_table() in text
+    assert registry.markdown_table() in text, "run: python -m squeezelab.registry --write docs/real-rig.md"

@@ -51,6 +51,7 @@ def test_shipped_bottle_preset_equals_the_model_defaults():
     ('[protocol]\ngrasp_width_mm = 60.0\n', "would crush the 64 mm bottle"),
     ('[sim.bottle]\ndiameter_mm = 18.0\n', "must be wider than safety.w_min_mm"),
     ('[rig.trigger]\ndriver = "gelo"\n', "unknown driver 'gelo'"),
+    ('[agents.teleop]\noperator = "keyboard"\n', "it is now rig.trigger.driver"),
     ('[rig]\nclock = "virtual"\n[rig.trigger]\ndriver = "keyboard"\n', "nobody in the loop"),
     ('[rig]\nclock = "virtual"\n[rig.scale]\ndriver = "kern"\n', "virtual"),
 ])
@@ -87,6 +88,9 @@ def test_config_show_and_exit_code_2(tmp_path, capsys):
     assert main(["config", "show"]) == 0
     out = capsys.readouterr().out
     assert "[rig.pressure]" in out and 'driver = "sim"' in out
+    # the registry's drivers for each device, and the grasp as the bottle makes it
+    assert "# driver: sim | ble\n[rig.pressure]" in out and "sim-operator | gello | sim | keyboard | none" in out
+    assert "grasp_clearance_mm = 64.5 mm" in out
     bad = tmp_path / "bad.toml"
     bad.write_text("[rig.scale]\ndriver = \"sim\"\nbaud = 1\n")
     r = subprocess.run([sys.executable, "-m", "squeezelab", "config", "show", "--config", str(bad)],
@@ -277,3 +281,30 @@ def test_toml_writer_is_its_own_module():
 
     text = dump_toml({"a": 1, "t": {"b": "x", "none": None, "u": {"c": [1.5, True]}}})
     assert tomllib.loads(text) == {"a": 1, "t": {"b": "x", "u": {"c": [1.5, True]}}}
+
+
+def test_nobody_asks_whether_a_device_is_simulated_by_its_driver_name():
+    """Who squeezes and what is simulated come from the registry, not from `driver == "sim"` branches."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    for path in [*sorted((root / "squeezelab" / "cli").glob("*.py")), root / "squeezelab" / "reproduce.py",
+                 root / "squeezelab" / "rig.py", root / "squeezelab" / "session.py"]:
+        text = path.read_text(encoding="utf-8")
+        for needle in ('== "sim"', '!= "sim"', '("sim", "none")', "plug_operator", "plug_people"):
+            assert needle not in text, f"{path.name}: {needle}"
+
+
+def test_a_driver_name_is_registered_once():
+    from typing import Literal
+
+    from squeezelab.settings import Strict
+
+    class AnotherKern(Strict):
+        driver: Literal["kern"] = "kern"
+
+    with pytest.raises(ValueError, match="registered twice"):
+        registry.register_driver("scale", device="x:Y")(AnotherKern)
+    with pytest.raises(ValueError, match="no device kind 'laser'"):
+        registry.register_driver("laser", device="x:Y")
+    assert registry.spec("scale", "kern").config.__name__ == "KernScaleConfig"      # unchanged

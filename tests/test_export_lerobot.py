@@ -92,7 +92,7 @@ def test_info_json(export):
     for name in DEFAULT_FEATURES:
         assert feats[name]["shape"] == [1] and feats[name]["dtype"] == ("float32" if name == "timestamp" else "int64")
     assert feats["observation.state"] == {"dtype": "float32", "shape": [13], "names": list(QPOS_NAMES)}
-    assert feats["action"]["dtype"] == "float32" and feats["action"]["shape"] == [1]
+    assert feats["action"] == {"dtype": "float32", "shape": [2], "names": ["move_mm", "command_width_mm"]}
     v = feats[VIDEO]
     assert v["dtype"] == "video" and v["shape"] == [24, 32, 3] and v["names"] == ["height", "width", "channels"]
     assert v["info"]["video.height"] == 24 and v["info"]["video.width"] == 32
@@ -111,7 +111,8 @@ def test_data_parquet_columns_and_values(export, source):
     assert t.column_names == columns
     assert t.num_rows == info["total_frames"]
     assert t.schema.field("observation.state").type == pa.list_(pa.float32(), 13)
-    assert t.schema.field("action").type == pa.float32()          # shape (1,): a plain column, as LeRobot writes
+    assert t.schema.field("action").type == pa.list_(pa.float32(), 2)
+    assert t.schema.field("privileged.pressure").type == pa.float64()   # shape (1,): a plain column, as LeRobot
     assert t.schema.field("timestamp").type == pa.float32()
     for k in DEFAULT_FEATURES[1:]:
         assert t.schema.field(k).type == pa.int64()
@@ -131,7 +132,10 @@ def test_data_parquet_columns_and_values(export, source):
     src = read_episode(source / "episode_0001.hdf5")
     rows = ep == 1
     np.testing.assert_array_equal(np.array(d["observation.state"], dtype=np.float32)[rows], src.qpos)
-    np.testing.assert_array_equal(np.array(d["action"], dtype=np.float32)[rows], src.action[:, 0])
+    act = np.array(d["action"], dtype=np.float32)[rows]
+    np.testing.assert_array_equal(act[:, 0], src.action[:, 0])
+    np.testing.assert_array_equal(act[:, 1], read_episode(source / "episode_0001.hdf5",
+                                                          extra=["command/width"]).extra["command/width"])
     np.testing.assert_array_equal(np.array(d["privileged.pressure"])[rows], src.pressure)
     np.testing.assert_array_equal(np.array(d["squeezelab.time"])[rows], src.time)
     w = np.array(d["privileged.scale_weight"])[rows]
@@ -333,3 +337,16 @@ def test_files_roll_over_at_the_size_limits(source, tmp_path, monkeypatch):
         assert data.column("index").to_pylist() == list(range(r["dataset_from_index"], r["dataset_to_index"]))
         with av.open(str(out / f"videos/{VIDEO}/chunk-000/file-{r[f'videos/{VIDEO}/file_index']:03d}.mp4")) as c:
             assert sum(1 for _ in c.decode(video=0)) == r["length"]
+
+
+def test_action_move_alone(source, tmp_path, capsys):
+    """--action move: the paper's 1-d relative move, shape (1,) -- a plain float column."""
+    assert main(["export", str(source), "--format", "lerobot", "--action", "move", "--out", str(tmp_path / "m")]) == 0
+    info = _info(tmp_path / "m")
+    assert info["features"]["action"] == {"dtype": "float32", "shape": [1], "names": ["move_mm"]}
+    t = pq.read_table(tmp_path / "m/data/chunk-000/file-000.parquet")
+    assert t.schema.field("action").type == pa.float32()
+    stats = json.loads((tmp_path / "m/meta/stats.json").read_text())
+    assert np.array(stats["action"]["mean"]).shape == (1,)
+    assert main(["export", str(source), "--format", "lerobot", "--action", "width", "--out", str(tmp_path / "w")]) == 2
+    assert "--action" in capsys.readouterr().err

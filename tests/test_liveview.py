@@ -134,3 +134,15 @@ def test_collect_with_view_writes_an_rrd_rerun_reads(tmp_path):
     assert len(RrdReader(str(rrd)).recordings()) == 1
     assert main(["collect", "--agent", "pi", "--trials", "1", "--out", str(out), "--quiet",
                  "--view", "nonsense"]) == 2
+
+
+def test_the_view_does_not_change_what_is_recorded(tmp_path):
+    """Same seed with and without --view: the same trial, value for value (virtual clock)."""
+    a, b = tmp_path / "plain", tmp_path / "viewed"
+    assert main(["collect", "--agent", "pi", "--trials", "1", "--out", str(a), "--quiet"]) == 0
+    assert main(["collect", "--agent", "pi", "--trials", "1", "--out", str(b), "--quiet",
+                 "--view", f"rrd:{tmp_path / 'v.rrd'}"]) == 0
+    ea, eb = (read_episode(list_episodes(d)[0], images=True) for d in (a, b))
+    np.testing.assert_array_equal(ea.pressure, eb.pressure)
+    np.testing.assert_array_equal(ea.qpos, eb.qpos)
+    np.testing.assert_array_equal(ea.images, eb.images)

@@ -208,6 +208,8 @@ def test_build_rig_kinds() -> None:
         build_rig(cfg, VirtualClock(), kinds=("scale",))
     with pytest.raises(DeviceError, match="no device kind"):
         build_rig(cfg, VirtualClock(), kinds=("pressure", "laser"))
+    with pytest.raises(DeviceError, match="needs a trigger, but rig.trigger.driver = 'none'"):
+        build_rig(load_config(None, sets=["rig.trigger.driver=none"]), VirtualClock(), trigger=True)
     with pytest.raises(DeviceError, match="needs a camera"):
         build_rig(load_config(None, sets=["rig.camera.driver=none"]), VirtualClock(), kinds=("pressure", "camera"))
 
@@ -255,3 +257,20 @@ def test_cli_manual_options(capsys: pytest.CaptureFixture[str], tmp_path: Path) 
     assert main(["collect", "--agent", "manual", "--people", "1", "--trials", "1", "-q", "--out", out]) == 0
     assert len(list((tmp_path / "x").glob("episode_*.hdf5"))) == 1
     assert "manual trials per person" in capsys.readouterr().out
+
+
+def test_reproduce_asks_the_rigs_hand(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`reproduce`'s manual stage plugs nobody in: on a rig whose hand is a person, the person is prompted."""
+    from rich.console import Console
+
+    from squeezelab.reproduce import Study, StudyPlan
+
+    asked: list[str] = []
+    monkeypatch.setattr("builtins.input", lambda text="": asked.append(text) or "")
+    cfg = _cfg(**{"rig.hand.driver": "person", "protocol.settle_s": 0.05, "protocol.equalise_s": 0.05,
+                  "protocol.average_s": 0.05})
+    study = Study(cfg, tmp_path, StudyPlan(manual_people=1), seed=0,
+                  console=Console(file=open(tmp_path / "log.txt", "w")), quiet=True)
+    summary = study.stage_manual(lambda _f: None)
+    assert summary["trials"] == 0                        # nobody turned the simulated bottle: empty at once
+    assert len(asked) == 4 and "Person 1 of 1" in asked[0]

@@ -17,8 +17,10 @@ What happens, once per checkpoint:
    definition (:meth:`ACT.decode`);
 2. for ``int8``: NNCF post-training quantisation calibrated on frames of the
    trials the checkpoint was trained on (``meta["train_trials"]``), then an
-   accuracy check against torch fp32 on held-out frames (``val_trials``);
-   a graph that misses :data:`ACCURACY_TOL_STD` is not used (bf16 instead);
+   accuracy check against torch fp32 on held-out frames (``val_trials``):
+   a recipe (:data:`INT8_RECIPES`) whose worst frame exceeds
+   :data:`CHECK_MARGIN` x :data:`ACCURACY_TOL_STD` is not used -- the next
+   one is tried (backbone only), then bf16;
 3. the graph is saved beside the checkpoint, in ``.openvino/`` next to the
    file, named by the hash of the checkpoint's weights
    (:func:`.checkpoint.weights_id`, recomputed from the loaded weights, so an
@@ -33,7 +35,9 @@ lock: safe from the control loop's worker thread.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
+import io
 import json
 import logging
 import os
@@ -53,12 +57,23 @@ log = logging.getLogger(__name__)
 
 HINT = "OpenVINO is not installed (pip install 'squeezelab[openvino]' for the fast CPU runtime)"
 #: bump when the exported graph changes meaning (inputs, normalisation): old cache files are ignored
-EXPORT_VERSION = 1
+EXPORT_VERSION = 2
 CACHE_DIR = ".openvino"
 #: every precision offered must give actions within this many action stds of torch fp32
 ACCURACY_TOL_STD = 0.05
 CALIBRATION_FRAMES = 64
-CHECK_FRAMES = 32
+CHECK_FRAMES = 64
+#: an int8 graph is kept only when its worst held-out frame is within this share of the tolerance: the
+#: check sees a sample of frames, the margin stands for those it does not see
+CHECK_MARGIN = 0.6
+#: int8 recipes, tried in order until one passes the accuracy check: (name, node-name patterns kept in
+#: float).  The decoder (10 query tokens) and the action head cost almost nothing but carry the output
+#: scale, so the first recipe keeps them in bf16/fp32; the second quantises the backbone only.
+INT8_RECIPES: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("int8", (".*decoder.*", ".*action_head.*")),
+    ("int8 backbone", (".*encoder.*", ".*decoder.*", ".*action_head.*", ".*_proj.*", ".*token_pos.*",
+                       ".*query_pos.*")),
+)
 
 
 class OpenVINOError(RuntimeError):
@@ -143,6 +158,7 @@ class ConversionReport:
 
     precision: str
     seconds: float
+    recipe: str = ""
     calibration_frames: int = 0
     check_frames: int = 0
     max_err_std: float | None = None
@@ -230,8 +246,8 @@ class OpenVINOPolicy:
     def _cached(self, kind: str) -> Any | None:
         if self.cache_root is None:
             return None
-        stem = self.cache_root / self._cache_stem(kind)
-        xml, bin_, rep = stem.with_suffix(".xml"), stem.with_suffix(".bin"), stem.with_suffix(".json")
+        stem = self._cache_stem(kind)            # has dots (the version): no Path.with_suffix
+        xml, bin_, rep = (self.cache_root / f"{stem}{ext}" for ext in (".xml", ".bin", ".json"))
         if not (xml.is_file() and bin_.is_file()):
             return None
         try:
@@ -319,16 +335,24 @@ class OpenVINOPolicy:
         nncf_log = logging.getLogger("nncf")
         level = nncf_log.level
         nncf_log.setLevel(logging.ERROR)
+        report = ConversionReport("int8", 0.0)
+        q = None
         try:
-            q = nncf.quantize(fp32, nncf.Dataset(samples), model_type=nncf.ModelType.TRANSFORMER,
-                              subset_size=len(samples))
-        except Exception as e:  # noqa: BLE001
-            first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-            raise OpenVINOError(f"NNCF could not quantise the model ({first[:160]})") from None
+            for recipe, keep_float in INT8_RECIPES:
+                try:
+                    with contextlib.redirect_stdout(io.StringIO()):       # NNCF's progress bars
+                        q = nncf.quantize(fp32, nncf.Dataset(samples), model_type=nncf.ModelType.TRANSFORMER,
+                                          subset_size=len(samples),
+                                          ignored_scope=nncf.IgnoredScope(patterns=list(keep_float), validate=False))
+                except Exception as e:  # noqa: BLE001
+                    first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+                    raise OpenVINOError(f"NNCF could not quantise the model ({first[:160]})") from None
+                report = ConversionReport("int8", 0.0, recipe=recipe, calibration_frames=len(samples))
+                self._check(q, report)
+                if report.ok:
+                    break
         finally:
             nncf_log.setLevel(level)
-        report = ConversionReport("int8", 0.0, calibration_frames=len(samples))
-        self._check(q, report)
         return q, report
 
     def _check(self, graph: Any, report: ConversionReport) -> None:
@@ -348,10 +372,12 @@ class OpenVINOPolicy:
             ref = self.reference(im, s)
             worst = max(worst, float((np.abs(got - ref) / std).max()))
         report.check_frames, report.max_err_std = len(images), round(worst, 4)
-        if worst > ACCURACY_TOL_STD:
+        limit = CHECK_MARGIN * ACCURACY_TOL_STD
+        if worst > limit:
             report.ok = False
-            report.note = (f"int8 actions differ from fp32 by {worst:.3f} action std on {len(images)} held-out "
-                           f"frames (tolerance {ACCURACY_TOL_STD})")
+            report.note = (f"int8 actions differ from fp32 by up to {worst:.3f} action std on {len(images)} "
+                           f"held-out frames (accepted: {limit:.3f}, {CHECK_MARGIN:g} x the {ACCURACY_TOL_STD} "
+                           f"tolerance)")
 
     def _compile(self, graph: Any, float_precision: str) -> Any:
         core = self._ov.Core()
@@ -361,6 +387,7 @@ class OpenVINOPolicy:
 
     def describe(self) -> str:
         extra = ""
-        if self.report is not None and self.report.max_err_std is not None:
-            extra = f", max error {self.report.max_err_std:.3f} action std on held-out frames"
+        if self.precision == "int8" and self.report is not None and self.report.max_err_std is not None:
+            extra = (f" ({self.report.recipe or 'int8'}; max error {self.report.max_err_std:.3f} action std on "
+                     f"{self.report.check_frames} held-out frames)")
         return f"OpenVINO {self._ov.__version__.split('-')[0]} {self.precision}{extra}"

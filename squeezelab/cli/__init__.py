@@ -37,12 +37,30 @@ def _register() -> None:
     from squeezelab.cli import collect, config_cmd, sim_cmd  # noqa: F401
     import importlib
 
-    for optional in ("score", "train", "devices", "teleop", "reproduce", "trigger", "export"):
+    for optional in ("score", "train", "devices", "teleop", "reproduce", "trigger", "export", "fakelab", "tune"):
         try:
             importlib.import_module(f"squeezelab.cli.{optional}")
         except ModuleNotFoundError as e:
             if e.name != f"squeezelab.cli.{optional}":
                 raise
+
+
+def _stop_signals_interrupt() -> None:
+    """SIGTERM and SIGHUP (systemd, Docker, a closed terminal) stop a command as Ctrl-C does.
+
+    Outside a collection run (training, scoring) they raise KeyboardInterrupt, which
+    every long command handles (training saves ``last.pt``); during a run the
+    session's own handlers bring the rig to its safe state first."""
+    import signal
+
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        try:
+            signal.signal(sig, interrupt)
+        except (ValueError, OSError):      # not the main thread
+            pass
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,6 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     from squeezelab.episodes import EpisodeError
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    _stop_signals_interrupt()
     _register()
     try:
         app(args=argv, prog_name="squeezelab")

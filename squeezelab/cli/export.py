@@ -39,6 +39,10 @@ def export_cmd(
         False, "--include-incomplete", help="export trials with complete = False too"),
     repo_id: str = typer.Option("squeezelab/squeeze", "--repo-id", help="lerobot: the repo id it is loaded under"),
     vcodec: str = typer.Option("auto", "--vcodec", help="lerobot: auto (AV1 if PyAV has it, else h264) | av1 | h264"),
+    action: str = typer.Option(
+        "move+width", "--action",
+        help="lerobot: move+width (relative move and commanded opening, mm; LeRobot's ACT cannot train a 1-d "
+             "action) | move"),
     act_length: str = typer.Option("pad", "--act-length", help="act: pad to the longest trial | cut to the shortest"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace OUT if it exists"),
 ) -> int:
@@ -52,7 +56,7 @@ def export_cmd(
             from squeezelab.export.lerobot import export_lerobot
 
             r = export_lerobot(inputs, out, include_incomplete=include_incomplete, repo_id=repo_id,
-                               vcodec=vcodec, overwrite=overwrite)
+                               vcodec=vcodec, action=action, overwrite=overwrite)
             names = {"libsvtav1": "AV1 (libsvtav1)", "libx264": "H.264 (libx264)"}
             video = f", video {names.get(r.codec, r.codec)}" if r.codec else ", no camera"
             console.print(f"LeRobot v3.0 dataset {escape(str(out))}: {r.episodes} episode(s), {r.frames} frames "

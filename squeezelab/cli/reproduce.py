@@ -35,11 +35,17 @@ def reproduce(
     plan = StudyPlan.quick_plan() if quick else StudyPlan()
     if steps is not None:
         plan = StudyPlan(**{**plan.__dict__, "train_steps": steps})
-    study = Study(cfg, out, plan, seed, console, quiet=quiet)
+    from squeezelab.dataset import Dataset, describe_command
+
+    # One study per folder at a time (each stage's dataset is locked again while it is written).
+    lock = Dataset.open(out, describe_command())
     try:
+        study = Study(cfg, out, plan, seed, console, quiet=quiet)
         report = study.run()
     except KeyboardInterrupt:
         console.print("[yellow]interrupted: finished stages are kept; run the same command to continue[/]")
         raise typer.Exit(130)
+    finally:
+        lock.close()
     console.print(f"report: {report}")
     return 0

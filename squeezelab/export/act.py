@@ -52,14 +52,14 @@ import numpy as np
 
 from squeezelab import __version__
 from squeezelab.episodes import (
-    ACTION, IMAGE_CAM, IMAGES, PHASE, PRESSURE, QPOS, STATE_DIM, TIME, read_episode,
+    ACT_IS_PAD, ACT_QVEL, ACTION, IMAGE_CAM, PHASE, PRESSURE, QPOS, STATE_DIM, TIME, read_episode,
 )
 from squeezelab.export import ExportError, atomic_folder, find_trials, finite_or_none, one_value
 from squeezelab.export.lerobot import select_trials
 from squeezelab.metrics import sigma
 
-QVEL = "observations/qvel"
-IS_PAD = "observations/is_pad"
+QVEL = ACT_QVEL
+IS_PAD = ACT_IS_PAD
 LENGTH_MODES = ("pad", "cut")
 
 
@@ -170,7 +170,3 @@ def export_act(
     return ActExport(out=Path(out), episodes=len(refs), length=T, mode=length, padded_steps=padded,
                      dropped_steps=dropped, exported=[r.path for r in refs], left_out=left_out,
                      seconds=time.perf_counter() - t_start)
-
-
-# names used above, kept importable for tests and docs
-__all__ = ["ActExport", "IS_PAD", "LENGTH_MODES", "QVEL", "act_name", "export_act", "IMAGES"]

@@ -19,8 +19,11 @@ Frames: one per control step (``fps`` = the control rate, 15 Hz).  ``timestamp``
 within 1e-4 s); the measured time is the extra feature ``squeezelab.time`` (``/time``).
 
 Features a LeRobot policy uses: ``observation.state`` (the 13-d opening + tactile
-state), ``action`` (the applied relative move, mm) and ``observation.images.wrist``
-(video).  Extra features are named so that LeRobot never takes them for policy
+state), ``action`` and ``observation.images.wrist`` (video).  ``action`` is
+(applied relative move, commanded opening) in mm by default: LeRobot loads a shape-(1,)
+feature as a scalar per frame, and its ACT then fails on a 1-d action (``mat1 and mat2
+shapes cannot be multiplied``), so the paper's 1-d move gets the commanded opening after
+it beside it; ``action="move"`` exports the move alone (shape (1,)) for other readers.  Extra features are named so that LeRobot never takes them for policy
 inputs (it treats every ``observation.*`` key as state): ``privileged.pressure``
 (Pa absolute), ``privileged.scale_weight`` (g, the latest reading at the step),
 ``privileged.trigger`` (teleop; NaN for trials without a trigger), and
@@ -41,6 +44,7 @@ import json
 import math
 import os
 import time
+import warnings
 from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
@@ -131,17 +135,14 @@ def feature_stats(values: np.ndarray) -> dict[str, np.ndarray]:
         nan = np.full(x.shape[1], np.nan)
         out.update({k: nan.copy() for k in STAT_NAMES if k != "count"})
         return out
-    with np.errstate(all="ignore"):
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)   # an all-NaN column stays NaN
-            out["min"] = np.nanmin(x, axis=0)
-            out["max"] = np.nanmax(x, axis=0)
-            out["mean"] = np.nanmean(x, axis=0)
-            out["std"] = np.nanstd(x, axis=0)
-            for q in QUANTILES:
-                out[f"q{int(q * 100):02d}"] = np.nanquantile(x, q, axis=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)      # an all-NaN column stays NaN
+        out["min"] = np.nanmin(x, axis=0)
+        out["max"] = np.nanmax(x, axis=0)
+        out["mean"] = np.nanmean(x, axis=0)
+        out["std"] = np.nanstd(x, axis=0)
+        for q in QUANTILES:
+            out[f"q{int(q * 100):02d}"] = np.nanquantile(x, q, axis=0)
     return out
 
 
@@ -342,10 +343,15 @@ def select_trials(refs: list[TrialRef], include_incomplete: bool) -> tuple[list[
     return keep, left
 
 
-def features_for(image_shape: tuple[int, int] | None, with_trigger: bool) -> dict[str, dict[str, Any]]:
+ACTION_MODES = {"move+width": ["move_mm", "command_width_mm"], "move": ["move_mm"]}
+
+
+def features_for(image_shape: tuple[int, int] | None, with_trigger: bool,
+                 action: str = "move+width") -> dict[str, dict[str, Any]]:
+    names = ACTION_MODES[action]
     feats: dict[str, dict[str, Any]] = {
         STATE_KEY: {"dtype": "float32", "shape": [STATE_DIM], "names": list(QPOS_NAMES)},
-        ACTION_KEY: {"dtype": "float32", "shape": [1], "names": ["move_mm"]},
+        ACTION_KEY: {"dtype": "float32", "shape": [len(names)], "names": names},
     }
     if image_shape is not None:
         feats[VIDEO_KEY] = {"dtype": "video", "shape": [image_shape[0], image_shape[1], 3],
@@ -394,16 +400,18 @@ def _hold(t_query: np.ndarray, t: np.ndarray, v: np.ndarray) -> np.ndarray:
 def _columns(ep, features: dict[str, dict[str, Any]], fps: int, frame0: int, episode: int) -> dict[str, np.ndarray]:
     n = len(ep.time)
     ex = ep.extra
+    width = np.asarray(ex.get(COMMAND_WIDTH, np.full(n, np.nan)), dtype=np.float32)
+    move = ep.action[:, 0].astype(np.float32)
     cols: dict[str, np.ndarray] = {
         STATE_KEY: ep.qpos.astype(np.float32),
-        ACTION_KEY: ep.action[:, 0].astype(np.float32),
+        ACTION_KEY: move if features[ACTION_KEY]["shape"] == [1] else np.stack([move, width], axis=1),
         PRESSURE_KEY: ep.pressure.astype(np.float64),
         SCALE_KEY: _hold(ep.time, ep.scale_time, ep.scale_weight).astype(np.float32),
         TIME_KEY: ep.time.astype(np.float64),
         PHASE_KEY: (ep.phase if ep.phase is not None else np.ones(n)).astype(np.int64),
         AGE_KEY: np.asarray(ex.get(AGE, np.full((n, len(AGE_NAMES)), np.nan)), dtype=np.float32),
         AGENT_ACTION_KEY: np.asarray(ex.get(AGENT_ACTION, np.full((n, 1), np.nan)), dtype=np.float32)[:, 0],
-        COMMAND_WIDTH_KEY: np.asarray(ex.get(COMMAND_WIDTH, np.full(n, np.nan)), dtype=np.float32),
+        COMMAND_WIDTH_KEY: width,
         "timestamp": (np.arange(n, dtype=np.float64) / fps).astype(np.float32),
         "frame_index": np.arange(n, dtype=np.int64),
         "episode_index": np.full(n, episode, dtype=np.int64),
@@ -526,6 +534,7 @@ def export_lerobot(
     include_incomplete: bool = False,
     repo_id: str = DEFAULT_REPO_ID,
     vcodec: str = "auto",
+    action: str = "move+width",
     overwrite: bool = False,
     task: str = TASK,
     progress: Callable[[int, int, Path], None] | None = None,
@@ -544,7 +553,9 @@ def export_lerobot(
     fps = int(round(rate))
     image_shape = one_value(refs, "camera size", lambda r: r.image_shape)
     with_trigger = any(r.has_trigger for r in refs)
-    features = features_for(image_shape, with_trigger)
+    if action not in ACTION_MODES:
+        raise ExportError(f"--action must be one of {', '.join(ACTION_MODES)}, not {action!r}")
+    features = features_for(image_shape, with_trigger, action)
     codec = pick_codec(vcodec) if image_shape is not None else None
     schema = data_schema(features)
     numeric = [k for k, ft in features.items() if ft["dtype"] not in ("video", "image")]

@@ -17,7 +17,7 @@ byte for byte, in input order and trial order, to ``OUT/episode_NNNN.hdf5`` with
 
 Refused with one line (exit code 2): trials of different ``schema_version``s, trials
 with a gripper whose camera sizes differ (one with frames and one without counts as
-different), different control rates, the same source file twice (same path, or the
+different) or whose control rates differ, the same source file twice (same path, or the
 same bytes: a copy, or a trial merged before whose ``source_sha256`` matches), and an
 OUT that exists.  OUT is written in a temporary folder and renamed at the end.
 """
@@ -37,7 +37,7 @@ from squeezelab import SCHEMA_VERSION, __version__
 from squeezelab.episodes import (
     SOURCE_ATTRS, episode_name, manifest_entry, read_manifest, write_manifest,
 )
-from squeezelab.export import ExportError, TrialRef, atomic_folder, camera_label, find_trials, finite_or_none
+from squeezelab.export import ExportError, TrialRef, atomic_folder, camera_label, find_trials
 from squeezelab.metrics import sigma
 
 
@@ -86,7 +86,8 @@ def _check(refs: list[TrialRef]) -> None:
                           f"{ra.path} and {rb.path}")
     rates = {}
     for r in refs:
-        rates.setdefault(r.rate_hz, r)
+        if r.has_gripper:                     # manual trials have no control loop
+            rates.setdefault(r.rate_hz, r)
     if len(rates) > 1:
         (fa, ra), (fb, rb) = list(rates.items())[:2]
         raise ExportError(f"cannot merge control rates {fa:g} Hz and {fb:g} Hz: {ra.path} and {rb.path}")
@@ -184,6 +185,3 @@ def merge(inputs: Iterable[str | Path], out: str | Path, *,
         write_manifest(root, manifest)
     return MergeResult(out=out, trials=len(entries), sources=list(sources.values()),
                        seconds=time.perf_counter() - t_start)
-
-
-__all__ = ["MergeResult", "merge", "file_sha256", "finite_or_none"]

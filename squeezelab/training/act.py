@@ -206,6 +206,21 @@ def make_optimizer(model: ACT, cfg: ACTConfig) -> torch.optim.Optimizer:
 
 
 @torch.no_grad()
+def clip_gradients(params: list[nn.Parameter], max_norm: float) -> torch.Tensor:
+    """``clip_grad_norm_`` without its no-op pass: gradients are scaled only when the norm exceeds ``max_norm``.
+
+    ``clip_grad_norm_`` always multiplies every gradient by
+    ``min(1, max_norm / (norm + 1e-6))`` -- a full read and write of 206 MB of
+    gradients even when the factor is exactly 1.  Same result, one pass less.
+    """
+    grads = [p.grad for p in params if p.grad is not None]
+    total = nn.utils.get_total_norm(grads)
+    if float(total) + 1e-6 > max_norm:
+        nn.utils.clip_grads_with_norm_(params, max_norm, total)
+    return total
+
+
+@torch.no_grad()
 def validate(model: ACT, ds: ChunkDataset, indices: np.ndarray, batch_size: int, device: torch.device,
              precision: str, kl_weight: float) -> dict[str, float]:
     """Mean validation losses: with the CVAE's posterior mean (l1, kl, loss) and with the
@@ -323,6 +338,7 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
     model.to(device)
     model.backbone.to(memory_format=torch.channels_last)
     optimizer = make_optimizer(model, cfg)
+    params = [p for p in model.parameters() if p.requires_grad]
     step = 0
     best_l1 = math.inf
     best_step = -1
@@ -425,7 +441,7 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
                 optimizer.zero_grad(set_to_none=True)
                 losses["loss"].backward()
                 if cfg.grad_clip_norm > 0:
-                    nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
+                    clip_gradients(params, cfg.grad_clip_norm)
                 optimizer.step()
                 step += 1
                 loss_value = float(losses["loss"].detach())

@@ -1,0 +1,160 @@
+"""``squeezelab tune``: identify the bottle, set the PI teacher, validate; ``squeezelab generalise``:
+σ per bottle preset for the PI teacher and trained policies."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.markup import escape
+from rich.table import Table
+
+from squeezelab.cli import app, console, err_console
+
+
+def _f(x: float, fmt: str) -> str:
+    return "—" if x is None or not math.isfinite(x) else format(x, fmt)
+
+
+@app.command()
+def tune(
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="rig config (TOML); default: the simulated rig"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="write the rig config with the tuned values here"),
+    trials: Optional[int] = typer.Option(
+        None, "--trials", "-n", min=0, help="validation: at most N trials (default: until the bottle is found empty); 0: none"),
+    target_flow: float = typer.Option(1.2, "--target-flow", help="flow on the scale the setpoint aims for (g/s)"),
+    compare: bool = typer.Option(False, "--compare", help="validate the current settings too, on the same draws"),
+    keep: Optional[Path] = typer.Option(None, "--keep", help="keep the identification and validation trials here"),
+    seed: Optional[int] = typer.Option(None, "--seed", help="random seed (simulator, P_init draws)"),
+    realtime: bool = typer.Option(False, "--realtime", help="pace the simulated rig at wall-clock speed"),
+    set_: list[str] = typer.Option([], "--set", help="override a config value: section.key=value (repeatable)"),
+) -> int:
+    """Identify the bottle at its working point (a relay test, ≤ 60 s), fit a model, set Kp, Ki, α
+    (SIMC), the setpoint offset for the target flow and the grasp; validate; write the config."""
+    from squeezelab.cli.collect import config_with_flags
+    from squeezelab.tune import TuneRefused, TuneSettings
+    from squeezelab.tune import tune as run_tune
+    from squeezelab.tune import write_config
+
+    if not (math.isfinite(target_flow) and target_flow > 0):
+        raise typer.BadParameter("must be a flow > 0 g/s", param_hint="--target-flow")
+    cfg = config_with_flags(config, seed, realtime, set_)
+    s = TuneSettings(target_flow_g_s=target_flow)
+    try:
+        result = run_tune(cfg, settings=s, trials=trials, compare=compare, workdir=keep)
+    except TuneRefused as e:
+        err_console.print(f"[red]tune refused:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
+        raise typer.Exit(2) from None
+    console.print(settings_table(result))
+    console.print(model_lines(result), highlight=False)
+    if result.validation is not None:
+        console.print(validation_table(result))
+        for name, ok in result.checks(target_flow).items():
+            console.print(f"  {'[green]ok[/]' if ok else '[red]missed[/]'}  {escape(name)}", highlight=False)
+    if out is not None:
+        i = result.ident
+        header = (f"# squeezelab tune on {cfg.source} (bottle {cfg.sim.bottle.preset!r}, seed {cfg.seed}):\n"
+                  f"# FOPDT K = {i.model.gain_pa_per_mm_s:.4g} Pa per mm/s, tau = {i.model.tau_s:.3g} s, "
+                  f"theta = {i.model.theta_s:.3f} s; SIMC tau_c = {i.gains['tauc_s']:.3f} s; "
+                  f"target flow {target_flow:g} g/s (docs/tuning.md)")
+        write_config(result.tuned, out, header)
+        console.print(f"wrote {out} (use it as --config {out})", highlight=False)
+    return 0
+
+
+def settings_table(result) -> Table:
+    cur, new = result.current, result.tuned
+    t = Table(title=f"PI teacher for bottle {cur.sim.bottle.preset!r}")
+    t.add_column("setting")
+    t.add_column("current", justify="right")
+    t.add_column("tuned", justify="right")
+    a, b = cur.agents.pi, new.agents.pi
+    t.add_row("Kp (mm/Pa)", f"{a.kp_mm_pa:.3g}", f"{b.kp_mm_pa:.3g}")
+    t.add_row("Ki (mm/(Pa s))", f"{a.ki_mm_pa_s:.3g}", f"{b.ki_mm_pa_s:.3g}")
+    t.add_row("alpha", f"{a.alpha:.4g}", f"{b.alpha:.4g}")
+    t.add_row("setpoint offset (Pa over P_rest)", f"{a.setpoint_offset_pa:.0f}", f"{b.setpoint_offset_pa:.0f}")
+    t.add_row("grasp width (mm)", f"{cur.grasp_width_mm:.1f}", f"{new.grasp_width_mm:.1f}")
+    lo, hi = cur.protocol.p_init_window_pa
+    lo2, hi2 = new.protocol.p_init_window_pa
+    t.add_row("P_init window (Pa)", f"{lo:.0f} .. {hi:.0f}", f"{lo2:.0f} .. {hi2:.0f}")
+    return t
+
+
+def model_lines(result) -> str:
+    i = result.ident
+    m, g = i.model, i.gains
+    lv = "; ".join(f"{x['mean_offset_pa']:.0f} Pa over P_rest: {_f(x['flow_g_s'], '.2f')} g/s" for x in i.levels)
+    lines = [
+        f"identified in {i.rig_seconds:.0f} s of regulation: noise {i.noise_pa:.0f} Pa, relay ±{i.relay['h_mm_s']:.2f} mm/s "
+        f"around {i.relay['bias_mm_s']:.2f} mm/s, swing ±{i.relay['amp_pa']:.0f} Pa, period {i.relay['period_s']:.2f} s",
+        f"model (closing speed → pressure): K = {m.gain_pa_per_mm_s:.4g} Pa per mm/s, τ = {m.tau_s:.3g} s, "
+        f"θ = {m.theta_s:.3f} s (K/τ = {m.slope_pa_s_per_mm_s:.0f} Pa/s per mm/s, fit R² {m.r2:.2f})",
+        f"SIMC: τc = {g['tauc_s']:.3f} s, Kc = {g['kc_mm_s_pa']:.3g} (mm/s)/Pa, τI = {g['ti_s']:.3f} s",
+        f"flow: {lv}; exponent {i.flow_exponent:.2f}; head at rest {i.head_pa:.0f} Pa",
+    ]
+    lines += [f"note: {n}" for n in i.notes]
+    return "\n".join(lines)
+
+
+def validation_table(result) -> Table:
+    t = Table(title="validation (PI trials on the rig in use)")
+    for col in ("settings", "trials", "σ Pa mean ± sd", "σ max", "flow g/s median [range]", "stops", "bottle found empty"):
+        t.add_column(col, justify="right")
+    for v in (result.baseline, result.validation):
+        if v is None:
+            continue
+        s = v.summary()
+        t.add_row(v.label, str(s["trials"]), f"{_f(s['sigma_mean'], '.1f')} ± {_f(s['sigma_sd'], '.1f')}",
+                  _f(s["sigma_max"], ".0f"),
+                  f"{_f(s['flow_median'], '.2f')} [{_f(s['flow_min'], '.2f')}, {_f(s['flow_max'], '.2f')}]",
+                  ", ".join(f"{k} {n}" for k, n in s["stops"].items()), "yes" if s["bottles_empty"] else "no")
+    return t
+
+
+@app.command()
+def generalise(
+    presets: str = typer.Option(..., "--presets", help="bottle presets (names or .toml paths), comma-separated"),
+    checkpoint: list[str] = typer.Option(
+        [], "--checkpoint", help="a trained policy as LABEL=CKPT (repeatable), e.g. pi=runs/ckpt_pi"),
+    tuned: bool = typer.Option(True, "--tuned/--as-configured", help="tune the PI teacher on each preset first"),
+    trials: Optional[int] = typer.Option(
+        None, "--trials", "-n", min=1, help="trials per preset and agent (default: one bottle, until empty)"),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="rig config (TOML); default: the simulated rig"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="keep the trials here (one folder per preset and agent)"),
+    seed: Optional[int] = typer.Option(None, "--seed"),
+    device: str = typer.Option("cpu", "--device", help="cpu | cuda (policies)"),
+    set_: list[str] = typer.Option([], "--set", help="override a config value: section.key=value (repeatable)"),
+) -> int:
+    """σ per bottle preset: the PI teacher (tuned on each preset, or as configured) and each trained policy,
+    in one table (the paper's future work: out-of-distribution bottles)."""
+    from squeezelab.cli.collect import config_with_flags
+    from squeezelab.tune import generalisation
+
+    names = [p.strip() for p in presets.split(",") if p.strip()]
+    if not names:
+        raise typer.BadParameter("name at least one preset", param_hint="--presets")
+    ckpts: dict[str, Path] = {}
+    for item in checkpoint:
+        if "=" not in item:
+            raise typer.BadParameter(f"{item!r}: expected LABEL=CKPT", param_hint="--checkpoint")
+        label, path = item.split("=", 1)
+        ckpts[label.strip()] = Path(path)
+    base = config_with_flags(config, seed, False, set_)
+    rows = generalisation(base, names, ckpts, tuned=tuned, trials=trials, out=out, device=device, console=console,
+                          config=config, sets=set_, seed=seed)
+    console.print(generalisation_table(rows, base.seed))
+    return 0
+
+
+def generalisation_table(rows, seed: int) -> Table:
+    t = Table(title=f"σ per bottle preset (seed {seed})")
+    for col in ("preset", "agent", "trials", "σ Pa mean ± sd", "flow g/s median", "on the scale", "note"):
+        t.add_column(col, justify="right")
+    for r in rows:
+        t.add_row(r["preset"], r["agent"], str(r.get("trials", 0)),
+                  f"{_f(r.get('sigma_mean', math.nan), '.1f')} ± {_f(r.get('sigma_sd', math.nan), '.1f')}",
+                  _f(r.get("flow_median", math.nan), ".2f"), f"{r.get('on_scale', 0)}/{r.get('trials', 0)}",
+                  escape(r.get("note", "")))
+    return t
