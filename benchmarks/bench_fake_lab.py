@@ -61,7 +61,7 @@ class Sampler:
         rig = self.rig
         while True:
             await asyncio.sleep(1 / 15)
-            if not rig.tasks or any(t.done() for t in rig.tasks):
+            if not rig.tasks or not all(d.connected for d in rig.devices().values()):
                 continue                    # not started yet, or closing: the streams are not running
             now = rig.clock.now()
             for kind, dev in rig.devices().items():
@@ -163,9 +163,8 @@ def main() -> int:
           f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f} at the end\n")
     print("| | fake lab: 7 real drivers, wire-level fakes | simulated twins, real time |")
     print("|---|---|---|")
-    for label, key in (("wall time, PI / teleop", None),):
-        print(f"| {label} | {lab_res['wall_pi']:.0f} s / {lab_res['wall_teleop']:.0f} s | "
-              f"{twin_res['wall_pi']:.0f} s / {twin_res['wall_teleop']:.0f} s |")
+    print(f"| wall time, PI / teleop | {lab_res['wall_pi']:.0f} s / {lab_res['wall_teleop']:.0f} s | "
+          f"{twin_res['wall_pi']:.0f} s / {twin_res['wall_teleop']:.0f} s |")
     cells = []
     for r in (lab_res, twin_res):
         late = r["late"]

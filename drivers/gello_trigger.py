@@ -43,6 +43,8 @@ log = logging.getLogger(__name__)
 PROTOCOL = 2.0
 ADDR_PRESENT_POSITION = 132
 COUNTS_PER_REV = 4096
+#: Longest single wait of a serial read for a status packet's bytes (the SDK loops until its packet timeout).
+READ_WAIT_S = 0.002
 MODELS = {1200: "XL330-M288-T", 1190: "XL330-M077-T", 1060: "XL430-W250-T", 1020: "XM430-W350"}
 
 #: Error numbers of the low 7 bits of a status packet's error byte (protocol 2.0).
@@ -103,6 +105,10 @@ class DynamixelReader:
         if not port.setBaudRate(self.baud):
             port.closePort()
             raise DeviceError(f"baud rate {self.baud} is not supported by dynamixel-sdk")
+        # dynamixel-sdk opens the port non-blocking (timeout 0) and polls it in a loop until the status
+        # packet is in: a busy wait, a quarter of a core at 200 reads/s (measured in the fake lab).  A
+        # short blocking read waits in the kernel instead; the SDK's own packet timeout still bounds it.
+        port.ser.timeout = READ_WAIT_S
         self.port = port
         result = COMM_RX_TIMEOUT
         for _ in range(tries):

@@ -1,5 +1,8 @@
 """Schunk EGK 40 gripper over Modbus RTU (pymodbus 3.16, asyncio client).
 
+(Over 400 lines on purpose: the BKS register map, the keep-alive and the fault handling are one
+wire protocol, kept whole.)
+
 The EGK is a SCHUNK "BKS" module.  Its parameters are Modbus holding registers
 at ``instance - 1`` (bkstools' convention), and every value travels as its
 *little-endian bytes in big-endian registers*: the float 12.5 mm is the two

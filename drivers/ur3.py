@@ -1,5 +1,8 @@
 """UR3 arm over ur-rtde 1.6.5, with ur_rtde kept in a child process.
 
+(Over 400 lines on purpose: the parent side of the child process -- calls, timeouts, the
+watchdog, restarts -- is one protocol and is kept whole.)
+
 Why a child process: ur_rtde holds Python's GIL while it blocks -- the
 RTDE/dashboard handshake has no timeout, a move waits for the robot's control
 script -- and a thread does not help (the whole interpreter stalls).  So the

@@ -1,5 +1,8 @@
 """Scoring trials and comparing agents the way the paper does (``squeezelab score``).
 
+(Over 400 lines on purpose: every metric of the paper, with its statistics, in one module that
+the CLI, the report and the plots all read.)
+
 Everything here is a pure computation on trial files or numbers: it reads, never
 writes, and never prints.  :mod:`squeezelab.cli.score` presents the results and
 :mod:`squeezelab.plots` draws them.

@@ -189,6 +189,9 @@ class IdentAgent:
                 if math.isfinite(q) and q > self.s.recentre_ratio * self.s.target_flow_g_s:
                     fast = True
                     self._recentre((p - self.p_rest) * (self.s.target_flow_g_s / q) ** (1.0 / self.s.flow_exponent0))
+            if t - self.marks[SQUEEZE] > self.s.squeeze_max_s:
+                self.phase, self.marks[STOPPED] = STOPPED, t      # no response: the analysis refuses
+                return self._clip(0.05, t, p)
             if p >= self.sp or fast:
                 self.phase, self.marks[RELAY] = RELAY, t
                 self.relay_sign = -1
@@ -301,15 +304,20 @@ class IdentAgent:
         start = self.periods[0]["t1"] if self.periods else self.marks[RELAY]
         keep = (t_arr >= start) & (t_arr <= t)
         gains = None
-        try:
-            model = fit_fopdt(v_arr[keep], p_arr[keep], self.ts, taus=[INTEGRATING_TAU_S])
-            gains = simc(model, self.ts, self.s)
-            self.online = {**asdict(model), **gains}
-        except TuneRefused:
-            pass
+        # On line: the integrating model of the relay periods (the leak needs both levels' flows).
+        slope, theta = relay_ipdt(self.periods[1:])
+        if math.isfinite(slope) and slope > 0:
+            try:
+                fit = fit_fopdt(v_arr[keep], p_arr[keep], self.ts, taus=[INTEGRATING_TAU_S])
+                model = Model(slope * INTEGRATING_TAU_S, INTEGRATING_TAU_S, max(theta, 0.5 * self.ts), slope,
+                              fit.r2, fit.residual_pa, fit.delay_steps)
+                gains = simc(model, self.ts, self.s)
+                self.online = {**asdict(model), **gains}
+            except TuneRefused:
+                pass
         if gains is None:
-            # No model: a cautious proportional-integral from the relay (Ziegler-Nichols-like
-            # halved); the analysis refuses afterwards anyway.
+            # No model: a soft, fixed pair just to hold the second level; the analysis refuses
+            # afterwards anyway (no oscillation or no excitation).
             gains = {"kp": 1e-4, "ki": 2e-4, "alpha": 0.99}
         q1 = self.flow_between(start, t)
         off0 = self.relay_offset
@@ -519,7 +527,10 @@ def analyse(ep: Any, agent: IdentAgent, cfg: Config, s: TuneSettings) -> Identif
     width = ep.qpos[:, 0].astype(np.float64)
     if RELAY not in marks:
         rise = float(np.nanmax(p) - p_rest) if len(p) else math.nan
-        why = "the opening reached W_min" if reason == "w_min" else f"within {s.squeeze_max_s:g} s"
+        if reason == "w_min" or np.nanmin(width) <= w_min + s.w_margin_mm + 0.05:
+            raise TuneRefused(f"saturation: the opening reached W_min ({w_min:g} mm) before the working point "
+                              f"(the pressure rose {rise:.0f} of {agent.setpoint_offset:.0f} Pa)")
+        why = f"within {s.squeeze_max_s:g} s"
         raise TuneRefused(
             f"no response: the pressure rose {rise:.0f} Pa of the {agent.setpoint_offset:.0f} Pa asked while the "
             f"opening closed from {width[0]:.1f} to {np.nanmin(width):.1f} mm ({why})")
@@ -551,7 +562,9 @@ def analyse(ep: Any, agent: IdentAgent, cfg: Config, s: TuneSettings) -> Identif
                               f"clipped by the safety limits")
     v = -applied / ts
     fit_k = (t >= periods[0]["t1"]) & (t < marks[LEVEL2])
-    fast = fit_fopdt(v[fit_k], p[fit_k], ts, taus=[INTEGRATING_TAU_S])
+    # How well a first order plus dead time explains the record (free time constant): the check
+    # that the response is identifiable at all.
+    fast = fit_fopdt(v[fit_k], p[fit_k], ts)
     amps = np.array([q["amp"] for q in periods[1:]])
     if np.median(amps) < s.min_swing_noise * agent.noise_pa:
         raise TuneRefused(f"too noisy: the relay's swing ±{np.median(amps):.0f} Pa is under {s.min_swing_noise:g}x "
@@ -600,6 +613,9 @@ def analyse(ep: Any, agent: IdentAgent, cfg: Config, s: TuneSettings) -> Identif
         tau = float(min(max(q1 / (v0 * dq) / slope, 0.1), INTEGRATING_TAU_S))
     else:
         notes.append("no leak identified: integrating model")
+    # A discrete controller adds at least half a period of delay; the relay's peaks, read at the
+    # control rate, can make the measured dead time shorter than that.
+    theta = max(theta, 0.5 * ts)
     model = Model(gain_pa_per_mm_s=slope * tau, tau_s=tau, theta_s=theta, slope_pa_s_per_mm_s=slope,
                   r2=fast.r2, residual_pa=fast.residual_pa, delay_steps=fast.delay_steps)
     gains = simc(model, ts, s)
@@ -655,10 +671,13 @@ def identify(cfg: Config, workdir: Path, s: TuneSettings | None = None, console:
                        s_max_g=cfg.protocol.s_max_g)
     folder = workdir / "identify"
     outcome = asyncio.run(run_collection(
-        run_cfg, agent, folder, trials=1, bottles=None, console=console, live=False,
+        run_cfg, agent, folder, trials=1, bottles=1, console=console, live=False,
         setup=lambda rig: agent.attach_scale(rig.scale), agent_attrs={"tune": "identification"},
     ))
     files = list_episodes(folder)
+    if not files and outcome.status.bottles_done:
+        raise TuneRefused(f"no response: the refill check found the bottle empty before the identification "
+                          f"({outcome.status.message or 'inverted = upright'})")
     if not outcome.ok or not files:
         raise TuneRefused(f"the identification trial did not complete ({outcome.stop_reason or 'no file'})")
     res = outcome.status.results[-1]
@@ -877,21 +896,24 @@ def generalisation(base: Config, presets: list[str], checkpoints: dict[str, Path
     from squeezelab.config import load_config
 
     rows: list[dict[str, Any]] = []
-    bottles = None if trials is not None else 1
+    bottles = 1            # with --trials: at most that many, but never past the first empty bottle
     with tempfile.TemporaryDirectory(prefix="squeezelab-generalise-") as tmp:
         root = Path(out) if out is not None else Path(tmp)
         for name in presets:
             over = {"seed": seed} if seed is not None else {}
             cfg = load_config(config, overrides=over, sets=[*(sets or []), f"sim.bottle.preset={name}"])
-            pi_cfg, note = cfg, "as configured"
+            pi_cfg, note, v = cfg, "as configured", None
             if tuned:
                 try:
-                    res = tune(cfg, trials=0, workdir=root / name / "tune")
-                    pi_cfg, note = res.tuned, (f"tuned: Kp {res.tuned.agents.pi.kp_mm_pa:.2g}, "
-                                               f"offset {res.tuned.agents.pi.setpoint_offset_pa:.0f} Pa")
+                    # The tune's own validation (after its offset refinement) is the PI row.
+                    res = tune(cfg, trials=trials, bottles=bottles, workdir=root / name / "tune")
+                    pi_cfg, v = res.tuned, res.validation
+                    note = (f"tuned: Kp {pi_cfg.agents.pi.kp_mm_pa:.2g}, Ki {pi_cfg.agents.pi.ki_mm_pa_s:.2g}, "
+                            f"offset {pi_cfg.agents.pi.setpoint_offset_pa:.0f} Pa")
                 except TuneRefused as e:
                     note = f"tune refused ({e}); as configured"
-            v = validate(rig_config_for_tune(pi_cfg), root / name / "pi", "pi", trials, bottles, console)
+            if v is None:
+                v = validate(rig_config_for_tune(pi_cfg), root / name / "pi", "pi", trials, bottles, console)
             rows.append(_row(name, "PI", v, note))
             for label, ckpt in checkpoints.items():
                 rows.append(_policy_row(pi_cfg, name, label, ckpt, root / name / f"act-{label}", trials, bottles,

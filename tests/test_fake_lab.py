@@ -240,3 +240,7 @@ def test_calibrate_trigger_measures_the_lab_triggers_angles(tmp_path: Path) -> N
     step = 360.0 / 4096                                         # one Present Position count
     assert abs(t.open_deg - lab_mod.TRIGGER_OPEN_DEG) <= step
     assert abs(t.closed_deg - lab_mod.TRIGGER_CLOSED_DEG) <= step
+    # The next session of the lab keeps the trigger's calibration (the rest of the file is rewritten).
+    assert main(["sim", "fake-lab", "--out", str(tmp_path / "lab"), "--", "config", "show"]) == 0
+    again = load_config(tmp_path / "lab" / "fakelab.toml").rig.trigger
+    assert (again.open_deg, again.closed_deg) == (t.open_deg, t.closed_deg)

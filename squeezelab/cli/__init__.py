@@ -28,7 +28,8 @@ err_console = Console(stderr=True)
 
 config_app = typer.Typer(help="Show and check configs.", no_args_is_help=True)
 app.add_typer(config_app, name="config")
-sim_app = typer.Typer(help="The simulated rig: calibration against the paper.", no_args_is_help=True)
+sim_app = typer.Typer(help="The simulated rig: calibration against the paper; the fake lab (real drivers, fake devices).",
+                      no_args_is_help=True)
 app.add_typer(sim_app, name="sim")
 
 

@@ -34,9 +34,8 @@ def tune(
     """Identify the bottle at its working point (a relay test, ≤ 60 s), fit a model, set Kp, Ki, α
     (SIMC), the setpoint offset for the target flow and the grasp; validate; write the config."""
     from squeezelab.cli.collect import config_with_flags
-    from squeezelab.tune import TuneRefused, TuneSettings
+    from squeezelab.tune import TuneRefused, TuneSettings, write_config
     from squeezelab.tune import tune as run_tune
-    from squeezelab.tune import write_config
 
     if not (math.isfinite(target_flow) and target_flow > 0):
         raise typer.BadParameter("must be a flow > 0 g/s", param_hint="--target-flow")
@@ -150,8 +149,11 @@ def generalise(
 
 def generalisation_table(rows, seed: int) -> Table:
     t = Table(title=f"σ per bottle preset (seed {seed})")
-    for col in ("preset", "agent", "trials", "σ Pa mean ± sd", "flow g/s median", "on the scale", "note"):
+    t.add_column("preset", no_wrap=True)
+    t.add_column("agent", no_wrap=True)
+    for col in ("trials", "σ Pa mean ± sd", "flow g/s median", "on the scale"):
         t.add_column(col, justify="right")
+    t.add_column("note", overflow="fold")
     for r in rows:
         t.add_row(r["preset"], r["agent"], str(r.get("trials", 0)),
                   f"{_f(r.get('sigma_mean', math.nan), '.1f')} ± {_f(r.get('sigma_sd', math.nan), '.1f')}",

@@ -185,15 +185,6 @@ def _fsync_tree(root: Path) -> None:
                     os.close(fd)
 
 
-def h5_str(v: Any) -> Any:
-    """A value for an HDF5 attribute (None and containers as JSON, like the episode writer)."""
-    if v is None:
-        return "null"
-    if isinstance(v, (dict, list, tuple)):
-        return json.dumps(v)
-    if isinstance(v, Path):
-        return str(v)
-    return v
 
 
 def copy_attrs(src: h5py.AttributeManager, dst: h5py.AttributeManager) -> None:

@@ -1,5 +1,8 @@
 """Export trials as a LeRobot v3.0 dataset (``squeezelab export --format lerobot``).
 
+(Over 400 lines on purpose: the whole v3.0 layout -- info, stats, tasks, episodes, data, videos --
+written in one pass, in the order LeRobot reads it.)
+
 Written with pyarrow (parquet) and PyAV (mp4), the extra ``[export]``; lerobot itself
 is not needed (and cannot be installed beside squeezelab's torch).  The layout is
 LeRobot's ``codebase_version`` "v3.0" (lerobot 0.4.x)::

@@ -1,5 +1,8 @@
 """Simulated twins of the rig's devices, each behind the same interface as its real driver.
 
+(Over 400 lines on purpose: one small twin per kind of device, side by side, so that their
+shared timing model reads in one place.)
+
 Each twin models its device's timing and noise (rates, latencies, resolution,
 drops) on top of :class:`~squeezelab.sim.physics.BottleWorld`, and is an event
 source of the :class:`~squeezelab.sim.engine.SimEngine`.

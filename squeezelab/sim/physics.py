@@ -1,5 +1,8 @@
 """The physical model of the instrumented squeeze bottle.
 
+(Over 400 lines on purpose: one model -- gas, walls, liquid, orientation, disturbances -- whose
+parts share state every step; split, it would read worse.)
+
 Everything here is plain arithmetic on floats: the model is stepped a few
 hundred times per simulated second, so it avoids numpy in the inner loop.
 

@@ -19,4 +19,9 @@ tests/conftest.py).
 The fakes take their values from callbacks, so a test can feed them the
 simulated world's state and run the whole protocol against a real driver
 (tests/test_mixed_rig.py).
+
+The device fakes now live in the product, :mod:`squeezelab.sim.fakelab` (the fake lab,
+``squeezelab sim fake-lab``, serves them to all seven real drivers at once,
+tests/test_fake_lab.py); ``fakes.fake_kern`` and the others here are those very modules
+under their old names.
 """

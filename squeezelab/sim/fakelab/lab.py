@@ -399,6 +399,15 @@ class FakeLab:
         from squeezelab.drivers import magtouch_calibration as mc
 
         mc.save(self.calibration_path, mc.linear(FINGERTIP_GAIN))
+        # The trigger's calibration belongs to the (lab's) trigger, not to one session: a config
+        # written before, once `calibrate-trigger` measured the angles, keeps them.
+        open_deg, closed_deg = 20.0, -22.0
+        if self.config_path.is_file():
+            try:
+                old = load_config(self.config_path).rig.trigger
+                open_deg, closed_deg = float(old.open_deg), float(old.closed_deg)
+            except Exception:  # noqa: BLE001 - an unreadable old file is simply rewritten
+                pass
         width, height, fps = CAMERA_MODE
         cam = self.cfg.rig.camera
         pol_h, pol_w = (getattr(cam, "height", 72), getattr(cam, "width", 96))
@@ -474,12 +483,8 @@ driver = "gello"
 port = "{self.fakes['trigger'].port}"
 baud = 57600
 servo_id = 7
-open_deg = 20.0             # placeholders: `squeezelab calibrate-trigger` measures the lab's trigger
-closed_deg = -22.0
-# The lab's servo is a Python thread on a shared CPU: now and then it misses dynamixel-sdk's ~34 ms
-# answer window, which a servo on a U2D2 does not.  A short back-off after a missed read keeps two
-# misses in a row inside stale_after_s (0.25 s); the misses are counted (`squeezelab devices`).
-retry_backoff_s = 0.02
+open_deg = {open_deg!r}             # `squeezelab calibrate-trigger` measures the lab's trigger (first: the
+closed_deg = {closed_deg!r}          # driver's placeholders, 20 and -22, as a new rig)
 
 [rig.hand]
 driver = "sim"              # the lab has no person squeezing by hand (manual trials stay simulated)
