@@ -36,7 +36,7 @@ def main() -> int:
 
     from squeezelab.agents.act.model import ACT, ModelSpec, act_loss
     from squeezelab.agents.act.runtime import autocast, resolve_precision
-    from squeezelab.training.act import make_optimizer
+    from squeezelab.training.act import clip_gradients, make_optimizer
     from squeezelab.config import ACTConfig
 
     if args.threads:
@@ -104,7 +104,7 @@ def main() -> int:
             loss = act_loss(out, model.normalise_actions(b["actions"]), b["is_pad"], cfg.kl_weight)["loss"]
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
+            clip_gradients(list(model.parameters()), cfg.grad_clip_norm)    # as squeezelab train does
             opt.step()
             return float(loss.detach())
 

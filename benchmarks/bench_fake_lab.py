@@ -140,7 +140,8 @@ def stream_cells(res: dict[str, Any], kind: str) -> tuple[str, str]:
         return driver or "—", "—"
     a = np.array(ages) * 1e3
     r = float(np.median(rates)) if rates else 0.0
-    return driver, f"{r:.1f} Hz, age p50 {np.percentile(a, 50):.0f} / p99 {np.percentile(a, 99):.0f} / max {a.max():.0f} ms"
+    p50, p99 = np.percentile(a, 50), np.percentile(a, 99)
+    return driver, f"{r:.1f} Hz, age p50 {p50:.0f} / p99 {p99:.0f} / max {a.max():.0f} ms"
 
 
 def main() -> int:

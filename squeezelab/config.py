@@ -215,6 +215,9 @@ class ACTConfig(Strict):
     n_vae_encoder_layers: int = Field(4, ge=1)
     latent_dim: int = Field(32, ge=1)
     use_vae: bool = True
+    drop_inputs: tuple[Literal["image", "tactile", "opening"], ...] = Field(
+        (), description="input ablation: inputs the policy never sees (zeroed after normalisation, in training "
+                        "and inference), e.g. [\"image\"]")
     dropout: Fraction = 0.1
     pre_norm: bool = False
     # loss and optimiser

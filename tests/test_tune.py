@@ -194,3 +194,46 @@ def test_generalise_tables_pi_and_a_policy_per_preset(act_ckpt, tmp_path, capsys
         assert name in out
     assert out.count("Π pi") == 2 and out.count(" PI ") >= 2
     assert len(list((tmp_path / "hot-sauce-150" / "act-pi").glob("episode_*.hdf5"))) == 1
+
+
+# ---------------------------------------------------------------------------
+# Input ablation (agents.act.drop_inputs): the policy never sees what is left out
+# ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("drop, varied", [(("image",), "image"), (("tactile",), "tactile"),
+                                          (("opening",), "opening")])
+def test_an_input_left_out_does_not_change_the_policy(drop, varied):
+    torch = pytest.importorskip("torch")
+    from squeezelab.agents.act.model import ACT, ModelSpec
+    from squeezelab.config import ACTConfig
+
+    cfg = ACTConfig.tiny(drop_inputs=list(drop))
+    spec = ModelSpec.from_config(cfg, state_dim=13, action_dim=1, image_size=(24, 32))
+    assert ModelSpec.from_dict(spec.to_dict()) == spec
+    torch.manual_seed(0)
+    model = ACT(spec).eval()
+    g = torch.Generator().manual_seed(1)
+    img = torch.randint(0, 256, (2, 24, 32, 3), dtype=torch.uint8, generator=g)
+    state = torch.randn(2, 13, generator=g)
+    img2, state2 = img.clone(), state.clone()
+    if varied == "image":
+        img2 = torch.randint(0, 256, (2, 24, 32, 3), dtype=torch.uint8, generator=g)
+    elif varied == "tactile":
+        state2[:, 1:] = torch.randn(2, 12, generator=g)
+    else:
+        state2[:, 0] = torch.randn(2, generator=g)
+    with torch.no_grad():
+        a, b = model.predict(img, state), model.predict(img2, state2)
+        assert torch.allclose(a, b)
+        # ... while the inputs kept still matter.
+        other = state.clone()
+        other[:, 0 if varied != "opening" else 1] += 3.0
+        assert not torch.allclose(a, model.predict(img, other))
+
+
+def test_drop_inputs_is_a_config_option():
+    cfg = load_config(None, sets=['agents.act.drop_inputs=["image", "tactile"]'])
+    assert cfg.agents.act.drop_inputs == ("image", "tactile")
+    with pytest.raises(Exception):
+        load_config(None, sets=['agents.act.drop_inputs=["pressure"]'])

@@ -62,11 +62,12 @@ class ModelSpec:
     use_vae: bool = True
     dropout: float = 0.1
     pre_norm: bool = False
+    drop_inputs: tuple[str, ...] = ()      # input ablation: "image", "tactile", "opening" (zeroed in decode)
 
     @classmethod
     def from_config(cls, cfg: Any, state_dim: int, action_dim: int, image_size: tuple[int, int]) -> "ModelSpec":
         names = ("chunk_size", "dim_model", "n_heads", "dim_feedforward", "n_encoder_layers", "n_decoder_layers",
-                 "n_vae_encoder_layers", "latent_dim", "use_vae", "dropout", "pre_norm")
+                 "n_vae_encoder_layers", "latent_dim", "use_vae", "dropout", "pre_norm", "drop_inputs")
         return cls(state_dim=state_dim, action_dim=action_dim, image_size=tuple(image_size),  # type: ignore[arg-type]
                    **{n: getattr(cfg, n) for n in names})
 
@@ -77,6 +78,7 @@ class ModelSpec:
     def from_dict(cls, d: dict[str, Any]) -> "ModelSpec":
         d = dict(d)
         d["image_size"] = tuple(d["image_size"])
+        d["drop_inputs"] = tuple(d.get("drop_inputs", ()))     # checkpoints from before the option
         return cls(**d)
 
 
@@ -258,6 +260,13 @@ class ACT(nn.Module):
                                        spec.dropout, spec.pre_norm)
             self.vae_latent = nn.Linear(d, 2 * spec.latent_dim)
             self.register_buffer("vae_pos", sine_table_1d(2 + spec.chunk_size, d), persistent=False)
+        # Input ablation: which state entries the policy sees (0: the opening, 1..: the taxels).
+        keep = torch.ones(spec.state_dim)
+        if "opening" in spec.drop_inputs:
+            keep[0] = 0.0
+        if "tactile" in spec.drop_inputs:
+            keep[1:] = 0.0
+        self.register_buffer("state_keep", keep, persistent=False)
         # Normalisation (filled by set_stats; saved with the weights)
         self.register_buffer("state_mean", torch.zeros(spec.state_dim))
         self.register_buffer("state_std", torch.ones(spec.state_dim))
@@ -376,6 +385,10 @@ class ACT(nn.Module):
         OpenVINO graph too, :mod:`.ov_runtime`), so there is one definition.
         """
         b = state_n.shape[0]
+        if self.spec.drop_inputs:                     # input ablation (ModelSpec.drop_inputs)
+            if "image" in self.spec.drop_inputs:
+                images_n = torch.zeros_like(images_n)
+            state_n = state_n * self.state_keep.to(state_n.dtype)
         feat = self.input_proj(self.backbone.features(images_n))                         # (B, D, h, w)
         h, w = feat.shape[-2:]
         img_tokens = feat.flatten(2).transpose(1, 2)                                      # (B, h*w, D)

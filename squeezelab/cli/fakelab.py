@@ -35,7 +35,8 @@ def fake_lab(
     out: Path = typer.Option(Path("runs/fakelab"), "--out", "-o",
                              help="folder for the lab's rig config (fakelab.toml) and fingertip calibration"),
     world: Optional[Path] = typer.Option(
-        None, "--world", help="config whose [sim] parameters the lab's world uses (default: the simulated rig's)"),
+        None, "--world",
+        help="config whose sim section (the world's parameters) the lab uses (default: the simulated rig's)"),
     seed: int = typer.Option(0, "--seed", help="the lab world's random seed"),
 ) -> None:
     """Start every device's wire-level fake fed by the simulated world; run COMMAND on the real drivers.

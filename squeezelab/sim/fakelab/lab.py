@@ -389,7 +389,9 @@ class FakeLab:
                 self.air.peripherals.remove(fake)
         elif kind == "camera":
             fake.close()
-        else:                                   # scale, tactile: the pty goes away
+        elif kind == "scale":                   # unplugged: the pty and the port's path go away
+            fake.__exit__(None, None, None)
+        else:                                   # tactile: the pty goes away
             fake.stop()
         self.fakes[f"stopped:{kind}"] = fake
 
