@@ -361,7 +361,11 @@ class EpisodeWriter:
             # Not libver "latest": its superblock marks the file open-for-write until it is
             # closed, and a file whose writer was killed then opens nowhere (h5clear needed).
             # From v1.8 formats up, a killed writer's file reads back to its last flush.
-            f = h5py.File(self.tmp, "w", libver=("v108", "latest"))
+            # locking=False: one writer per dataset folder is our own lock's job
+            # (squeezelab.dataset); HDF5's flock would be inherited by any child process
+            # forked while the file is open and outlive the writer, so that the finished
+            # file then fails to open ("unable to lock file").
+            f = h5py.File(self.tmp, "w", libver=("v108", "latest"), locking=False)
             self._init_file(f)
             f.flush()           # from here on, a killed run leaves a file the next start can read
             while True:
@@ -579,7 +583,7 @@ def open_episode(path: str | Path) -> h5py.File:
     """Open a trial file read-only, with a clear error for anything that is not one."""
     path = Path(path)
     try:
-        f = h5py.File(path, "r")
+        f = h5py.File(path, "r", locking=False)   # finished files are never written again
     except FileNotFoundError:
         raise EpisodeError(f"{path}: no such file") from None
     except OSError as e:
