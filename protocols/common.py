@@ -2,17 +2,13 @@
 
 from __future__ import annotations
 
-import asyncio
 import logging
 import math
-from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from squeezelab.clock import Clock
 from squeezelab.devices import Stream
-from squeezelab.episodes import EpisodeWriter
 
 log = logging.getLogger(__name__)
 
@@ -34,18 +30,3 @@ def bottle_is_empty(p_inverted: float, p_upright: float, threshold_pa: float) ->
     head = p_inverted - p_upright
     message = f"inverted - upright = {head:.0f} Pa"
     return (not math.isfinite(head) or head < threshold_pa), message
-
-
-async def close_writer(writer: EpisodeWriter, status: Any, reason: str, complete: bool, t_origin: float,
-                       **attrs: Any) -> Path | None:
-    """Finish a trial's file and wait (off the event loop) until it is renamed into place.
-
-    A write that failed is logged and shown in ``status.message``; the run goes on
-    and the trial is reported without a file (None)."""
-    writer.finish(reason, complete, t_origin=t_origin, **attrs)
-    try:
-        return await asyncio.to_thread(writer.wait)
-    except Exception as e:  # noqa: BLE001 - keep the run going, report the loss
-        log.error("%s", e)
-        status.message = str(e)
-        return None

@@ -44,8 +44,8 @@ import numpy as np
 
 from squeezelab.clock import utc_timestamp
 from squeezelab.episodes import (
-    PHASE, TIME, TIMING_SCHEDULED, _TIME_COLUMNS, episode_name, list_episodes, manifest_entry, read_manifest,
-    write_manifest,
+    PHASE, TIME, TIMING_SCHEDULED, _TIME_COLUMNS, episode_name, list_episodes, manifest_entry, next_episode_index,
+    read_manifest, write_manifest,
 )
 
 log = logging.getLogger(__name__)
@@ -160,8 +160,8 @@ class Dataset:
 
     # ------------------------------------------------------------------ numbering
     def _first_free_index(self) -> int:
-        indices = [int(p.stem.split("_")[1]) for p in list_episodes(self.folder)]
-        return max(indices, default=-1) + 1
+        # After recovery no leftover .partial is in the folder: the next index follows the files.
+        return next_episode_index(self.folder)
 
     def allocate(self) -> int:
         """The index of the next trial of this run."""
