@@ -228,7 +228,7 @@ class CollectProtocol(TrialProtocol):
         self.recorder = Recorder(self.rig, writer, self.observer)
         self.gripper.sync_target()
         self.steps = 0
-        self.live = self.loop.live = type(self.loop.live)()
+        self.loop.live = self.live          # the trial's fresh statistics (open_trial made them)
         self.ticker = self.clock.ticker(self.p.rate_hz)
         self.trial_start = self.clock.now()
         self.t_origin = self.trial_start

@@ -574,8 +574,3 @@ def config_from_json(text: str) -> Config:
     """Rebuild a config saved in an episode or checkpoint (plain JSON, never a pickle)."""
     data = json.loads(text)
     return Config.model_validate(data)
-
-
-# Old names, kept until their last users outside the config modules are renamed.
-SafetyCfg = SafetyConfig
-BottleCfg = BottleConfig

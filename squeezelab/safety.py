@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from squeezelab.config import SafetyCfg
+from squeezelab.config import SafetyConfig
 from squeezelab.devices import Gripper
 
 
@@ -34,7 +34,7 @@ class AppliedMove:
 
 
 class SafeGripper:
-    def __init__(self, gripper: Gripper, safety: SafetyCfg, control_period: float) -> None:
+    def __init__(self, gripper: Gripper, safety: SafetyConfig, control_period: float) -> None:
         self.gripper = gripper
         self.w_min = safety.w_min_mm
         self.max_step = safety.max_step_mm

@@ -11,7 +11,7 @@ from squeezelab.agents.base import Observation, TrialContext
 from squeezelab.agents.registry import make_agent
 from squeezelab.agents.constant import ConstantSpeedAgent
 from squeezelab.agents.pi import PIAgent
-from squeezelab.config import Config, SafetyCfg
+from squeezelab.config import Config, SafetyConfig
 from squeezelab.devices import Gripper
 from squeezelab.safety import SafeGripper, UnsafeAction
 from squeezelab.clock import VirtualClock
@@ -92,7 +92,7 @@ class RecordingGripper(Gripper):
 
 async def test_safe_gripper_limits_every_move():
     g = RecordingGripper()
-    safe = SafeGripper(g, SafetyCfg(w_min_mm=20.0, max_step_mm=0.5, max_speed_mm_s=20.0), 1 / 15)
+    safe = SafeGripper(g, SafetyConfig(w_min_mm=20.0, max_step_mm=0.5, max_speed_mm_s=20.0), 1 / 15)
     m = await safe.step(-3.0)                         # asks for 3 mm in one cycle
     assert m.applied == pytest.approx(-0.5) and m.limited and m.target == pytest.approx(49.5)
     assert g.sent[-1][0] == pytest.approx(49.5) and g.sent[-1][1] <= 20.0

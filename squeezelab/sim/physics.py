@@ -65,7 +65,7 @@ from collections import deque
 from dataclasses import dataclass
 import numpy as np
 
-from squeezelab.config import BottleCfg, SimConfig
+from squeezelab.config import BottleConfig, SimConfig
 from squeezelab.sim.randoms import Randoms
 
 G = 9.81
@@ -86,7 +86,7 @@ class FlowLaw:
     interpolation on a uniform pressure grid.
     """
 
-    def __init__(self, bottle: BottleCfg, p_max: float = 40_000.0, step: float = 2.0) -> None:
+    def __init__(self, bottle: BottleConfig, p_max: float = 40_000.0, step: float = 2.0) -> None:
         liq, ori = bottle.liquid, bottle.orifice
         r = ori.diameter_mm / 2000.0               # m
         length = ori.length_mm / 1000.0
