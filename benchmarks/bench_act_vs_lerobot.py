@@ -81,10 +81,59 @@ def ours(data: Path, steps: int, warmup: int, threads: int) -> dict:
                                progress=lambda step, _n: stamps.append(time.perf_counter())))
         wall = time.perf_counter() - t0
     dt = np.diff(np.asarray(stamps))[warmup - 1:]
-    return {"samples_per_s": 8 / float(dt.mean()), "s_per_step": float(dt.mean()),
+    compute = compute_only_s(r.model, cfg, data)
+    return {"samples_per_s": 8 / float(dt.mean()), "s_per_step": float(dt.mean()), "compute_s": compute,
             "median_s_per_step": float(np.median(dt)), "parameters": sum(p.numel() for p in r.model.parameters()),
             "precision": resolve_precision(cfg.precision, torch.device("cpu")), "wall_s": wall,
             "threads": torch.get_num_threads()}
+
+
+def compute_only_s(model, cfg, data: Path, steps: int = 3) -> float:
+    """Seconds of one optimiser step of the trained model on a fixed batch held in memory: the
+    model's own arithmetic (forward, loss, backward, clipping, AdamW), no loader -- the floor that
+    no data pipeline can go under with these kernels."""
+    import numpy as np
+    import torch
+
+    from squeezelab.agents.act.model import act_loss
+    from squeezelab.agents.act.runtime import autocast, resolve_precision
+    from squeezelab.training.act import _to, clip_gradients, make_optimizer
+    from squeezelab.training.data import ChunkDataset, scan
+
+    trials, _ = scan([data])
+    ds = ChunkDataset(trials, cfg.chunk_size, trials[0].image_hw)
+    b = _to(ds.batch(np.arange(min(8, len(ds)))), torch.device("cpu"))
+    opt = make_optimizer(model, cfg)
+    params = [p for p in model.parameters() if p.requires_grad]
+    precision = resolve_precision(cfg.precision, torch.device("cpu"))
+    model.train()
+    times = []
+    for i in range(steps + 1):
+        t0 = time.perf_counter()
+        with autocast(torch.device("cpu"), precision):
+            out = model(b["images"], b["state"], b["actions"], b["is_pad"])
+        loss = act_loss(out, model.normalise_actions(b["actions"]), b["is_pad"], cfg.kl_weight)["loss"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        clip_gradients(params, cfg.grad_clip_norm)
+        opt.step()
+        if i:
+            times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def machine() -> str:
+    from squeezelab.agents.act.runtime import cpu_native_bf16
+
+    name = "?"
+    try:
+        for line in open("/proc/cpuinfo", encoding="utf-8"):
+            if line.startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{name}, {os.cpu_count()} cores, native bf16: {'yes' if cpu_native_bf16() else 'no'}"
 
 
 def run_child(cmd: list[str], env: dict | None = None, timeout: float = 1800) -> dict:
@@ -174,7 +223,20 @@ def main() -> int:
         print(f"{label:>8} {us:11.2f} " + " ".join(f"{t:13.2f}" for t in theirs)
               + f"   {ratio:5.2f}x  >= {TARGET:g}x: {'met' if ok else 'MISSED'}")
     print(f"(samples/s, best of {args.rounds} round(s), loader included; ratio over the faster LeRobot setting; "
-          f"load average now {load()})")
+          f"load average now {load()}; machine: {machine()})")
+    if not ok_all:
+        print("\nwhat limits it (seconds per step of 8 samples):")
+        for label, best in results:
+            us = best["squeezelab"]
+            lr = max((best[f"lerobot {p}"] for p in args.lerobot_precisions.split(",")),
+                     key=lambda r: r["samples_per_s"])
+            ceiling = lr["s_per_step"] / us["compute_s"]
+            print(f"  {label}: squeezelab {us['s_per_step']:.3f} s, of which the model's own arithmetic on a batch "
+                  f"in memory {us['compute_s']:.3f} s ({us['precision']}); LeRobot {lr['s_per_step']:.3f} s "
+                  f"(waiting for data {lr.get('data_s', float('nan')):.3f} s, update {lr.get('update_s', float('nan')):.3f} s, "
+                  f"{lr['precision']}). Even a free loader gives at most {ceiling:.2f}x: "
+                  + ("2x needs the same model's arithmetic to run faster than these oneDNN kernels do here."
+                     if ceiling < TARGET else "the rest of our step is the loader: see the figures above."))
     return 0 if ok_all else 1
 
 

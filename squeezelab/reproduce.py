@@ -15,6 +15,16 @@ training stage continues from its ``last.pt``):
 8. ``eval_teleop``  -- the teleop policy, 32 trials from 4 bottles (same seed: same bottles)
 9. ``report``       -- scores, figures and ``DIR/report.md``
 
+With a budget curve (``StudyPlan.budgets``) each training runs to the largest budget and keeps
+the checkpoint of every budget on the way (:attr:`squeezelab.training.act.TrainOptions.snapshots`:
+ACT's optimiser has no schedule, so the first k steps of a longer run are a k-step run), and
+``eval_pi-b<k>`` / ``eval_teleop-b<k>`` evaluate each budget other than the main one.
+
+Profiles (:data:`PROFILES`) size the study: ``quick`` (a smoke test), ``cpu`` (the default, sized
+for a 2-core CPU) and ``paper`` (340x480 images and a training budget equivalent to the paper's
+1.5 h on an RTX 4080, :data:`PAPER_TRAIN_STEPS`; needs a GPU).  :class:`SeedStudies` runs one
+whole study per seed in ``DIR/seed-<s>/`` and writes ``DIR/report.md`` over the seeds.
+
 The result is reported as measured.  The simulator was calibrated on the
 demonstrations (PI, constant speed, teleop, manual) before any policy was
 trained; nothing here adjusts anything after seeing the policies' scores.
@@ -55,14 +65,85 @@ class StudyPlan:
     eval_bottles: int = paper.EVAL_BOTTLES
     train_steps: int | None = None         # None: agents.act.steps
     quick: bool = False
+    #: training budgets (steps) of the budget curve; () for none.  The main budget is train_steps.
+    budgets: tuple[int, ...] = ()
+    profile: str = "cpu"
 
     @classmethod
     def quick_plan(cls) -> "StudyPlan":
         return cls(manual_people=2, pi_trials=8, pi_bottles=1, teleop_trials=8, teleop_bottles=1,
-                   eval_trials=3, eval_bottles=1, train_steps=150, quick=True)
+                   eval_trials=3, eval_bottles=1, train_steps=150, quick=True, profile="quick")
 
 
 STAGES = ("manual", "pi", "teleop", "constant", "train_pi", "train_teleop", "eval_pi", "eval_teleop", "report")
+POLICIES = ("pi", "teleop")
+
+#: The paper's budget, "about 1.5 h on an NVIDIA RTX4080", in optimiser steps of batch 8 at 340x480.
+#: One such step is 445 GFLOP (forward and backward, counted by torch.utils.flop_counter on the
+#: default ACT); an RTX 4080 peaks at 48.7 TFLOP/s in TF32 (PyTorch's default for convolutions), and
+#: a batch-8 model this size with its data loading sustains a fraction of that -- at 17 % (8.2 TFLOP/s,
+#: 54 ms a step) 1.5 h is 100,000 steps, which is also LeRobot's default ACT training length.  The
+#: range for 10-35 % is 60,000-200,000 steps; this is an estimate, not a measurement.
+PAPER_TRAIN_STEPS = 100_000
+PAPER_STEP_GFLOP = 445.0
+
+
+@dataclass(frozen=True)
+class Profile:
+    """A named size of the whole study (``reproduce --profile``)."""
+
+    name: str
+    summary: str
+    plan: StudyPlan
+    sets: tuple[str, ...] = ()          # config overrides, as --set would give them
+    device: str = "cpu"
+    budget_curve: tuple[int, ...] = ()  # suggested budgets for --budget-curve auto
+
+
+PROFILES: dict[str, Profile] = {
+    "quick": Profile("quick", "smoke test of every stage (< 10 min on 2 CPU cores)", StudyPlan.quick_plan(),
+                     sets=("agents.act.val_every=50",), budget_curve=(50, 100, 150)),
+    "cpu": Profile("cpu", "the study at 72x96 sized for a 2-core CPU (about 1.5 h a seed without native bf16)",
+                   StudyPlan(), budget_curve=(500, 1000, 2500, 10000)),
+    "paper": Profile("paper", f"the paper's settings: 340x480 images, {PAPER_TRAIN_STEPS:,} training steps "
+                     "(the paper's 1.5 h on an RTX 4080, estimated); needs a GPU",
+                     StudyPlan(train_steps=PAPER_TRAIN_STEPS, profile="paper"),
+                     sets=("rig.camera.height=340", "rig.camera.width=480"), device="cuda",
+                     budget_curve=(10_000, 25_000, 50_000, PAPER_TRAIN_STEPS)),
+}
+
+
+def parse_seeds(text: str, base: int = 0) -> list[int]:
+    """``"3"`` -> three seeds from ``base`` (0, 1, 2); ``"0,4,7"`` -> those seeds."""
+    parts = [p.strip() for p in str(text).split(",") if p.strip()]
+    try:
+        values = [int(p) for p in parts]
+    except ValueError:
+        raise ValueError(f"--seeds {text!r}: a count (3) or a comma-separated list of seeds (0,1,2)") from None
+    if not values or any(v < 0 for v in values):
+        raise ValueError(f"--seeds {text!r}: a count (3) or a comma-separated list of seeds (0,1,2)")
+    if len(parts) == 1 and "," not in str(text):
+        return list(range(base, base + values[0]))
+    if len(set(values)) != len(values):
+        raise ValueError(f"--seeds {text!r}: a seed is given twice")
+    return values
+
+
+def parse_budgets(text: str, profile: Profile) -> tuple[int, ...]:
+    """``"auto"`` -> the profile's suggestion; ``"1000,2500,10000"`` -> those budgets (steps)."""
+    if text.strip() == "auto":
+        return profile.budget_curve
+    try:
+        values = sorted({int(p) for p in text.split(",") if p.strip()})
+    except ValueError:
+        raise ValueError(f"--budget-curve {text!r}: training steps, e.g. 1000,2500,10000 (or auto)") from None
+    if len(values) < 2 or values[0] < 1:
+        raise ValueError(f"--budget-curve {text!r}: at least two budgets of 1 step or more")
+    return tuple(values)
+
+
+class StudyError(ValueError):
+    """A study folder that cannot be continued (unreadable study.json); one line."""
 
 
 @dataclass
@@ -78,16 +159,50 @@ class Study:
     """Runs the stages, keeps ``study.json`` up to date, and shows the progress."""
 
     def __init__(self, cfg: Config, out: Path, plan: StudyPlan, seed: int, console: Console,
-                 quiet: bool = False) -> None:
+                 quiet: bool = False, device: str = "cpu") -> None:
         self.cfg = cfg
         self.out = Path(out)
         self.plan = plan
         self.seed = seed
         self.console = console
         self.quiet = quiet
+        self.device = device
         self.state_path = self.out / "study.json"
         self.records: dict[str, StageRecord] = {}
         self._load()
+
+    # ------------------------------------------------------------------ what runs
+    def stage_seed(self, offset: int) -> int:
+        """The seed of one stage: ``10 * seed + offset`` (manual 0, PI 1, teleop 2, evaluations 3,
+        constant 5), so the stages of different study seeds never share draws."""
+        return 10 * self.seed + offset
+
+    @property
+    def main_steps(self) -> int:
+        return self.plan.train_steps or self.cfg.agents.act.steps
+
+    @property
+    def train_total(self) -> int:
+        """Steps each training runs: the main budget, or the largest of the budget curve."""
+        return max((self.main_steps, *self.plan.budgets))
+
+    @property
+    def extra_budgets(self) -> list[int]:
+        """The budget-curve budgets evaluated in stages of their own (all but the main one)."""
+        return [b for b in sorted(set(self.plan.budgets)) if b != self.main_steps]
+
+    @property
+    def stages(self) -> list[str]:
+        extra = [f"eval_{pol}-b{b}" for b in self.extra_budgets for pol in POLICIES]
+        return [*STAGES[:-1], *extra, STAGES[-1]]
+
+    def checkpoint(self, policy: str, budget: int | None = None) -> Path:
+        """The checkpoint folder an evaluation of ``policy`` at ``budget`` steps loads."""
+        from squeezelab.training.act import snapshot_dir
+
+        folder = self.folder(f"train_{policy}")
+        budget = budget or self.main_steps
+        return snapshot_dir(folder, budget) if self.plan.budgets else folder
 
     # ------------------------------------------------------------------ bookkeeping
     def _load(self) -> None:
@@ -96,31 +211,51 @@ class Study:
                 raw = json.loads(self.state_path.read_text(encoding="utf-8"))
                 self.records = {k: StageRecord(**v) for k, v in raw.get("stages", {}).items()}
             except (json.JSONDecodeError, TypeError) as e:
-                raise ValueError(f"{self.state_path}: unreadable study state ({e}); move it away to start over") from None
+                raise StudyError(f"{self.state_path}: unreadable study state ({e}); move it away to start over") from None
 
     def _save(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
-        data = {"software_version": __version__, "seed": self.seed, "plan": asdict(self.plan),
+        data = {"software_version": __version__, "seed": self.seed, "plan": asdict(self.plan), "device": self.device,
                 "updated": utc_timestamp(), "stages": {k: asdict(v) for k, v in self.records.items()}}
         tmp = self.state_path.with_suffix(".json.tmp")
         tmp.write_text(json.dumps(data, indent=1), encoding="utf-8")
         tmp.replace(self.state_path)
 
     def params(self, stage: str) -> str:
-        """What a stage depends on (its inputs and sizes); a change redoes it and what follows."""
+        """What a stage depends on (its inputs and sizes); a change redoes it and what follows.
+
+        An evaluation depends on the checkpoint it loads -- the training data, config, seed and
+        the budget -- not on the other budgets the training keeps, so adding a budget to the
+        curve redoes (continues) the trainings but no evaluation already made."""
         p = self.plan
-        sizes = {
+        budget = None
+        if stage.startswith("eval_") and "-b" in stage:
+            stage_kind, budget = stage.split("-b")[0], int(stage.split("-b")[1])
+        else:
+            stage_kind = stage
+        evals = [s for s in self.stages if s.startswith("eval_")]
+        sizes: tuple[Any, ...] = {
             "manual": (p.manual_people,), "pi": (p.pi_trials, p.pi_bottles),
             "teleop": (p.teleop_trials, p.teleop_bottles), "constant": (p.constant_speed,),
-            "train_pi": (p.train_steps,), "train_teleop": (p.train_steps,),
+            "train_pi": (self.train_total, p.budgets), "train_teleop": (self.train_total, p.budgets),
             "eval_pi": (p.eval_trials, p.eval_bottles), "eval_teleop": (p.eval_trials, p.eval_bottles),
             "report": (),
-        }[stage]
-        upstream = {"train_pi": ["pi"], "train_teleop": ["teleop"], "eval_pi": ["train_pi"],
-                    "eval_teleop": ["train_teleop"], "report": [s for s in STAGES if s != "report"]}.get(stage, [])
-        key = json.dumps({"stage": stage, "sizes": sizes, "seed": self.seed, "config": self.cfg.to_json(),
-                          "upstream": [self.params(u) for u in upstream]},
+        }[stage_kind]
+        if stage_kind.startswith("eval_"):
+            policy = stage_kind[len("eval_"):]
+            sizes = (*sizes, self._checkpoint_key(policy, budget or self.main_steps))
+        upstream = {"train_pi": ["pi"], "train_teleop": ["teleop"],
+                    "report": [s for s in self.stages if s != "report"]}.get(stage_kind, [])
+        key = json.dumps({"stage": stage_kind, "sizes": sizes, "seed": self.seed, "config": self.cfg.to_json(),
+                          "upstream": [self.params(u) for u in upstream],
+                          **({"evals": evals} if stage == "report" else {})},
                          sort_keys=True)
+        return hashlib.sha256(key.encode()).hexdigest()[:16]
+
+    def _checkpoint_key(self, policy: str, budget: int) -> str:
+        """What a checkpoint is made of: its data stage, the config, the seed and its budget."""
+        key = json.dumps({"data": self.params(policy), "config": self.cfg.to_json(), "seed": self.seed,
+                          "budget": budget, "snapshot": bool(self.plan.budgets)}, sort_keys=True)
         return hashlib.sha256(key.encode()).hexdigest()[:16]
 
     def is_done(self, stage: str) -> bool:
@@ -134,13 +269,25 @@ class Study:
     def folder(self, stage: str) -> Path:
         return self.out / {"train_pi": "ckpt_pi", "train_teleop": "ckpt_teleop"}.get(stage, stage)
 
+    def eval_stage(self, policy: str, budget: int | None = None) -> str:
+        """The stage that evaluates ``policy`` at ``budget`` steps (None or the main budget: eval_<policy>)."""
+        if budget is None or budget == self.main_steps:
+            return f"eval_{policy}"
+        return f"eval_{policy}-b{budget}"
+
+    def budget_list(self) -> list[int]:
+        """Every budget evaluated, the main one included, ascending."""
+        return sorted({self.main_steps, *self.plan.budgets})
+
     # ------------------------------------------------------------------ running
     def estimate_s(self, stage: str) -> float:
         """A rough duration for the progress display's time-left (seconds)."""
         p = self.plan
-        steps = p.train_steps or self.cfg.agents.act.steps
+        steps = self.train_total
         per_step = 0.75 if not p.quick else 0.5          # training, 2-core CPU, 72x96
         per_eval_trial = 25.0 if not p.quick else 15.0   # ~300 forward passes
+        if stage.startswith("eval_"):
+            return p.eval_trials * per_eval_trial
         return {
             "manual": 3 * p.manual_people, "pi": 0.6 * p.pi_trials, "teleop": 0.6 * p.teleop_trials,
             "constant": 2, "train_pi": steps * per_step, "train_teleop": steps * per_step,
@@ -149,7 +296,7 @@ class Study:
         }[stage]
 
     def run(self, only: list[str] | None = None) -> Path:
-        stages = [s for s in STAGES if only is None or s in only]
+        stages = [s for s in self.stages if only is None or s in only]
         todo = [s for s in stages if not self.is_done(s)]
         total = sum(self.estimate_s(s) for s in stages)
         done_w = sum(self.estimate_s(s) for s in stages if s not in todo)
@@ -170,13 +317,19 @@ class Study:
                     prog.update(overall, completed=base + weight * fraction)
 
                 t0 = time.perf_counter()
-                summary = getattr(self, f"stage_{stage}")(tick)
+                summary = self._stage_function(stage)(tick)
                 self.mark(stage, time.perf_counter() - t0, summary or {})
                 tick(1.0)
                 prog.update(task, visible=False)
                 self.console.print(f"{stage}: done in {time.perf_counter() - t0:.0f} s "
                                    + (f"({_brief(summary)})" if summary else ""), highlight=False)
         return self.out / "report.md"
+
+    def _stage_function(self, stage: str) -> Callable[[Callable[[float], None]], dict[str, Any]]:
+        if stage.startswith("eval_") and "-b" in stage:
+            policy, budget = stage[len("eval_"):].split("-b")
+            return lambda tick: self._eval(stage, policy, int(budget), tick)
+        return getattr(self, f"stage_{stage}")
 
     # ------------------------------------------------------------------ collection stages
     def _fresh(self, stage: str) -> Path:
@@ -216,20 +369,21 @@ class Study:
 
         out = self._fresh("manual")
         cfg = self.cfg.model_copy(deep=True)
-        cfg.seed = self.seed
+        cfg.seed = self.stage_seed(0)
         outcome = asyncio.run(run_manual(cfg, out, people=self.plan.manual_people, trials=None, console=self.console,
                                          live=False))         # who squeezes is the rig's hand driver
         return _results_summary(_checked(outcome))
 
     def stage_pi(self, tick: Callable[[float], None]) -> dict[str, Any]:
-        return self._collect("pi", "pi", self.plan.pi_trials, self.plan.pi_bottles, self.seed + 1, tick)
+        return self._collect("pi", "pi", self.plan.pi_trials, self.plan.pi_bottles, self.stage_seed(1), tick)
 
     def stage_teleop(self, tick: Callable[[float], None]) -> dict[str, Any]:
-        return self._collect("teleop", "teleop", self.plan.teleop_trials, self.plan.teleop_bottles, self.seed + 2,
-                             tick)
+        return self._collect("teleop", "teleop", self.plan.teleop_trials, self.plan.teleop_bottles,
+                             self.stage_seed(2), tick)
 
     def stage_constant(self, tick: Callable[[float], None]) -> dict[str, Any]:
-        return self._collect("constant", "constant", 1, None, self.seed + 5, tick, speed=self.plan.constant_speed)
+        return self._collect("constant", "constant", 1, None, self.stage_seed(5), tick,
+                             speed=self.plan.constant_speed)
 
     # ------------------------------------------------------------------ learning stages
     def _train(self, stage: str, data: str, tick: Callable[[float], None]) -> dict[str, Any]:
@@ -237,12 +391,14 @@ class Study:
 
         out = self.folder(stage)
         act_cfg = self.cfg.agents.act.model_copy(deep=True)
-        steps = self.plan.train_steps or act_cfg.steps
+        steps = self.train_total
         act_cfg.steps = steps
         act_cfg.seed = self.seed
         resume = (out / "last.pt").exists()
+        snapshots = tuple(self.budget_list()) if self.plan.budgets else ()
         opts = TrainOptions(datasets=[self.folder(data)], out=out, cfg=act_cfg, resume=resume, steps=steps,
-                            quiet=True, console=self.console, progress=lambda step, total: tick(step / total))
+                            quiet=True, console=self.console, progress=lambda step, total: tick(step / total),
+                            device=self.device, snapshots=snapshots)
         r = train(opts)
         if r.interrupted:
             raise KeyboardInterrupt
@@ -255,15 +411,16 @@ class Study:
     def stage_train_teleop(self, tick: Callable[[float], None]) -> dict[str, Any]:
         return self._train("train_teleop", "teleop", tick)
 
-    def _eval(self, stage: str, ckpt_stage: str, tick: Callable[[float], None]) -> dict[str, Any]:
+    def _eval(self, stage: str, policy: str, budget: int | None, tick: Callable[[float], None]) -> dict[str, Any]:
         from squeezelab.agents.act.policy import ACTAgent, agent_options
         from squeezelab.session import run_collection
 
         out = self._fresh(stage)
         cfg = self.cfg.model_copy(deep=True)
-        cfg.seed = self.seed + 3                     # the same bottles for both policies
+        cfg.seed = self.stage_seed(3)                 # the same bottles for both policies and every budget
         a = cfg.agents.act
-        agent = ACTAgent.from_checkpoint(self.folder(ckpt_stage), **agent_options(a))
+        agent = ACTAgent.from_checkpoint(self.checkpoint(policy, budget), **agent_options(a),
+                                         device=self.device)
         agent.check_rig(cfg)
         attrs = agent.episode_attrs()
         trials = self.plan.eval_trials
@@ -276,6 +433,7 @@ class Study:
         outcome = asyncio.run(run_collection(cfg, agent, out, trials=trials, bottles=self.plan.eval_bottles,
                                              console=self.console, live=False, agent_attrs=attrs, on_trial=on_trial))
         s = _results_summary(_checked(outcome))
+        s["budget_steps"] = budget or self.main_steps
         lat = agent.latency_summary()
         if lat:
             s["policy_step_p50_ms"] = round(lat["p50_ms"], 1)
@@ -283,10 +441,10 @@ class Study:
         return s
 
     def stage_eval_pi(self, tick: Callable[[float], None]) -> dict[str, Any]:
-        return self._eval("eval_pi", "train_pi", tick)
+        return self._eval("eval_pi", "pi", None, tick)
 
     def stage_eval_teleop(self, tick: Callable[[float], None]) -> dict[str, Any]:
-        return self._eval("eval_teleop", "train_teleop", tick)
+        return self._eval("eval_teleop", "teleop", None, tick)
 
     # ------------------------------------------------------------------ report
     def stage_report(self, tick: Callable[[float], None]) -> dict[str, Any]:
@@ -323,3 +481,91 @@ def _brief(summary: dict[str, Any]) -> str:
         return (f"{summary['complete']}/{summary['trials']} complete trials, σ {summary['sigma_mean']} ± "
                 f"{summary['sigma_sd']} Pa, best {summary['sigma_best']}")
     return ", ".join(f"{k} {v}" for k, v in summary.items())
+
+
+class SeedStudies:
+    """One whole study per seed, in ``DIR/seed-<s>/`` (each resumable on its own), and
+    ``DIR/report.md`` over the seeds (:func:`squeezelab.reproduce_report.write_seeds_report`)."""
+
+    def __init__(self, cfg: Config, out: Path, plan: StudyPlan, seeds: list[int], console: Console,
+                 quiet: bool = False, device: str = "cpu") -> None:
+        self.cfg = cfg
+        self.out = Path(out)
+        self.plan = plan
+        self.seeds = list(seeds)
+        self.console = console
+        self.device = device
+        self.studies = [Study(cfg, self.out / f"seed-{s}", plan, s, console, quiet=quiet, device=device)
+                        for s in self.seeds]
+
+    def run(self) -> Path:
+        from squeezelab.reproduce_report import write_seeds_report
+
+        for i, study in enumerate(self.studies):
+            self.console.print(f"[bold]seed {study.seed}[/] ({i + 1} of {len(self.studies)}): {study.out}",
+                               highlight=False)
+            study.run()
+        return write_seeds_report(self)
+
+
+def probe_step_s(cfg: Config, device: str, steps: int = 3) -> float:
+    """Seconds per training step of the config's ACT at its camera size on ``device``: a few steps on
+    random data after one warm-up (for the duration a profile prints before it starts)."""
+    from squeezelab.agents.act._torch import torch
+    from squeezelab.agents.act.model import ACT, ModelSpec, act_loss
+    from squeezelab.agents.act.runtime import autocast, resolve_device, resolve_precision
+    from squeezelab.training.act import make_optimizer
+
+    a = cfg.agents.act
+    dev = resolve_device(device)
+    hw = tuple(a.image_size) if a.image_size is not None else (cfg.rig.camera.height, cfg.rig.camera.width)
+    spec = ModelSpec.from_config(a, state_dim=13, action_dim=2, image_size=hw)  # type: ignore[arg-type]
+    model = ACT(spec).to(dev)
+    model.backbone.to(memory_format=torch.channels_last)
+    opt = make_optimizer(model, a)
+    precision = resolve_precision(a.precision, dev)
+    b = a.batch_size
+    images = torch.randint(0, 255, (b, *hw, 3), dtype=torch.uint8, device=dev)
+    state = torch.randn(b, 13, device=dev)
+    actions = torch.randn(b, a.chunk_size, 2, device=dev)
+    pad = torch.zeros(b, a.chunk_size, dtype=torch.bool, device=dev)
+    times = []
+    for i in range(steps + 1):
+        t0 = time.perf_counter()
+        with autocast(dev, precision):
+            out = model(images, state, actions, pad)
+        loss = act_loss(out, actions, pad, a.kl_weight)["loss"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        if i:
+            times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def duration_estimate(study: Study, step_s: float, eval_step_s: float = 0.02) -> float:
+    """Seconds the study's unfinished stages should take: two trainings at ``step_s`` a step, the
+    evaluations at about 300 policy steps a trial (``eval_step_s`` each, plus the simulation)."""
+    total = 0.0
+    for stage in study.stages:
+        if study.is_done(stage):
+            continue
+        if stage.startswith("train_"):
+            total += study.train_total * step_s
+        elif stage.startswith("eval_"):
+            total += study.plan.eval_trials * 300 * (eval_step_s + 0.003)
+        else:
+            total += study.estimate_s(stage)
+    return total
+
+
+def format_duration(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    if seconds < 3 * 86400:
+        return f"{seconds / 3600:.1f} h"
+    return f"{seconds / 86400:.1f} days"

@@ -17,7 +17,9 @@ import numpy as np
 from squeezelab import __version__, paper
 from squeezelab.config import Config
 from squeezelab.episodes import list_episodes
-from squeezelab.scoring import ScoreReport, auc_better, bootstrap_auc, build_report, gaussian_p_better, score_paths
+from squeezelab.scoring import (
+    ScoreReport, auc_better, bootstrap_auc, build_report, gaussian_p_better, score_paths, seeds_auc,
+)
 
 
 class StudyLike(Protocol):
@@ -25,11 +27,29 @@ class StudyLike(Protocol):
 
     out: Path
     seed: int
-    plan: Any          # .quick, .constant_speed
+    plan: Any          # .quick, .profile, .constant_speed, .budgets
     cfg: Config
+    device: str
     records: Mapping[str, Any]   # stage -> record with .seconds and .summary
 
     def folder(self, stage: str) -> Path: ...
+
+    def stage_seed(self, offset: int) -> int: ...
+
+    def eval_stage(self, policy: str, budget: int | None = None) -> str: ...
+
+    def budget_list(self) -> list[int]: ...
+
+
+class SeedsLike(Protocol):
+    """What the report over seeds reads (:class:`squeezelab.reproduce.SeedStudies` is one)."""
+
+    out: Path
+    seeds: list[int]
+    studies: list[Any]   # StudyLike, one per seed
+    cfg: Config
+    plan: Any
+    device: str
 
 
 #: The stages whose trials the report scores, in the table's order, and the paper dataset each one is.
@@ -84,8 +104,9 @@ def write_report(study: StudyLike) -> Path:
     lines: list[str] = []
     w = lines.append
     w("# squeezelab reproduce: the study on the simulated rig\n")
-    w(f"software {__version__}; seed {study.seed}; plan {'quick' if study.plan.quick else 'full'}; "
-      f"rig `{study.cfg.rig.name}` ({'simulated' if study.cfg.rig.all_sim else 'real'})\n")
+    w(f"software {__version__}; seed {study.seed}; profile `{study.plan.profile}`; device {study.device}; "
+      f"rig `{study.cfg.rig.name}` ({'simulated' if study.cfg.rig.all_sim else 'real'}); camera "
+      f"{study.cfg.rig.camera.height}x{study.cfg.rig.camera.width}; training {study.budget_list()[-1]:,} steps\n")
     w(f"## Scores (σ of the bottle pressure after the first {discard:g} s, Pa; complete trials)\n")
     w("| dataset | trials (complete) | σ mean ± sd | best | paper: trials | paper: σ mean ± sd | paper: best |")
     w("|---|---|---|---|---|---|---|")
@@ -128,6 +149,11 @@ def write_report(study: StudyLike) -> Path:
     else:
         w("No manual or teleop trials to compare.\n")
 
+    if study.plan.budgets:
+        w(_budget_section([study], figs))
+
+    w(_rollout_section(study, figs))
+
     # Figures
     w("## Figures\n")
     made = _figures(study, data, scored, figs)
@@ -146,9 +172,10 @@ def write_report(study: StudyLike) -> Path:
     w("## Discussion\n")
     w(_discussion(data))
     w("## Reproducibility\n")
-    w(f"Seeds: manual {study.seed}, PI {study.seed + 1}, teleop {study.seed + 2}, evaluations {study.seed + 3} "
-      f"(the same bottles for both policies), constant speed {study.seed + 5}; ACT training seed {study.seed}. "
-      f"Software {__version__}. Run again with the same command to keep finished stages.\n")
+    w(f"Seeds: manual {study.stage_seed(0)}, PI {study.stage_seed(1)}, teleop {study.stage_seed(2)}, evaluations "
+      f"{study.stage_seed(3)} (the same bottles for both policies and every budget), constant speed "
+      f"{study.stage_seed(5)}; ACT training seed {study.seed}. Software {__version__}. Run again with the same "
+      "command to keep finished stages.\n")
     w("<details><summary>effective config</summary>\n\n```toml")
     w(study.cfg.to_toml().rstrip())
     w("```\n</details>\n")
@@ -212,3 +239,192 @@ def _discussion(data: dict[str, dict[str, Any]]) -> str:
             "the teacher's score; one that imitates the human should approach the human's."
         )
     return " ".join(parts) + "\n"
+
+
+# ---------------------------------------------------------------------------
+# Budget curve, rollouts, and the report over seeds
+# ---------------------------------------------------------------------------
+
+
+def _folder_scores(folder: Path) -> np.ndarray:
+    """σ of a folder's scored trials (the same rules as ``squeezelab score``); empty if none."""
+    if not folder.exists():
+        return np.array([])
+    report = score_paths([str(folder)], by="dataset")
+    return np.array([t.sigma_pa for t in report.trials])
+
+
+def _p_cell(pairs: list[tuple[np.ndarray, np.ndarray]]) -> str:
+    est, lo, hi = seeds_auc(pairs)
+    return "—" if not math.isfinite(est) else f"{est:.0%} [{lo:.0%}, {hi:.0%}]"
+
+
+def _budget_section(studies: list[Any], figs: Path) -> str:
+    """σ of each policy and P[Π_PI better] against the training budget, over the studies (seeds)."""
+    budgets = studies[0].budget_list()
+    lines = ["## Training-budget curve\n",
+             f"Each training ran to {budgets[-1]:,} steps and kept the best checkpoint of every budget on the way "
+             "(the optimiser has no schedule, so the first k steps of the run are a k-step run); every budget was "
+             f"evaluated on the same bottles. {len(studies)} seed(s): σ is the mean over all evaluation trials "
+             "± the sd between seeds' means (one seed: between trials); P as in the comparison above.\n",
+             "| training steps | samples seen | Π_PI σ (Pa) | Π_Teleop σ (Pa) | P[Π_PI better] [95 %] |",
+             "|---|---|---|---|---|"]
+    curve: list[tuple[int, float, float, float, float, float]] = []
+    for b in budgets:
+        per = [(_folder_scores(st.folder(st.eval_stage("pi", b))), _folder_scores(st.folder(st.eval_stage("teleop", b))))
+               for st in studies]
+        cells = []
+        means = []
+        for side in (0, 1):
+            arrays = [p[side] for p in per if len(p[side])]
+            if not arrays:
+                cells.append("—")
+                means.append((math.nan, math.nan))
+                continue
+            pooled = np.concatenate(arrays)
+            spread = (np.std([a.mean() for a in arrays], ddof=1) if len(arrays) > 1
+                      else (pooled.std(ddof=1) if len(pooled) > 1 else 0.0))
+            cells.append(f"{pooled.mean():.0f} ± {spread:.0f} (n {len(pooled)})")
+            means.append((float(pooled.mean()), float(spread)))
+        pairs = [p for p in per if len(p[0]) and len(p[1])]
+        est = seeds_auc(pairs)[0] if pairs and len(pairs) == len(per) else math.nan
+        batch = studies[0].cfg.agents.act.batch_size
+        lines.append(f"| {b:,} | {b * batch:,} | {cells[0]} | {cells[1]} | "
+                     f"{_p_cell(pairs) if len(pairs) == len(per) else '—'} |")
+        curve.append((b, *means[0], *means[1], est))
+    lines.append("")
+    made = _budget_figure(curve, figs / "budget_curve.png")
+    if made:
+        lines.append("![σ and P against the training budget](figures/budget_curve.png)\n")
+    return "\n".join(lines) + "\n"
+
+
+def _budget_figure(curve: list[tuple[int, float, float, float, float, float]], path: Path) -> bool:
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    steps = np.array([c[0] for c in curve], dtype=float)
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(9, 3.4))
+    for (m, sd), label in (((1, 2), "Π_PI"), ((3, 4), "Π_Teleop")):
+        ax.errorbar(steps, [c[m] for c in curve], yerr=[c[sd] for c in curve], marker="o", capsize=3, label=label)
+    ax.axhline(paper.DATASETS[paper.ACT_PI].mean, color="C0", ls=":", lw=1, label="paper Π_PI")
+    ax.axhline(paper.DATASETS[paper.ACT_TELEOP].mean, color="C1", ls=":", lw=1, label="paper Π_Teleop")
+    ax.set_xscale("log")
+    ax.set_xlabel("training steps")
+    ax.set_ylabel("σ (Pa)")
+    ax.legend(fontsize=7)
+    bx.plot(steps, [c[5] for c in curve], marker="o", color="k")
+    bx.axhline(paper.P_PI_BETTER, color="k", ls=":", lw=1, label="paper")
+    bx.axhline(0.5, color="grey", lw=0.5)
+    bx.set_xscale("log")
+    bx.set_ylim(0, 1)
+    bx.set_xlabel("training steps")
+    bx.set_ylabel("P[Π_PI better]")
+    bx.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def _rollout_section(study: Any, figs: Path) -> str:
+    """Why Π_Teleop scores as it does against its demonstrations, from the rollouts
+    (:mod:`squeezelab.study_analysis`)."""
+    from squeezelab.study_analysis import analyse_rollouts, rollout_figure, rollout_section
+
+    folders = {k: study.folder(k) for k in ("pi", "teleop", "eval_pi", "eval_teleop")}
+    analysis = analyse_rollouts(folders)
+    text = rollout_section(analysis)
+    if rollout_figure(analysis, figs / "rollouts.png"):
+        text += "\n![mean pressure and move from low and from high starts](figures/rollouts.png)\n"
+    return text + "\n"
+
+
+def write_seeds_report(runner: SeedsLike) -> Path:
+    """``DIR/report.md`` over the seeds: each seed's row, P[Π_PI better] over seeds with an
+    interval for seed and trial variance (:func:`squeezelab.scoring.seeds_auc`), the budget curve."""
+    out = runner.out
+    figs = out / "figures"
+    figs.mkdir(parents=True, exist_ok=True)
+    studies = runner.studies
+    lines: list[str] = []
+    w = lines.append
+    w("# squeezelab reproduce: the study over seeds\n")
+    first = studies[0]
+    w(f"software {__version__}; seeds {', '.join(str(s) for s in runner.seeds)}; profile `{runner.plan.profile}`; "
+      f"device {runner.device}; rig `{runner.cfg.rig.name}` "
+      f"({'simulated' if runner.cfg.rig.all_sim else 'real'}); camera "
+      f"{runner.cfg.rig.camera.height}x{runner.cfg.rig.camera.width}; training {first.budget_list()[-1]:,} steps; "
+      f"each seed is a whole study (its own demonstrations, trainings and evaluations) in `seed-<s>/`, with its "
+      "own report.\n")
+    w("## Each seed (σ mean ± sd over complete trials, Pa)\n")
+    w("| seed | PI demos | Teleop demos | Π_PI | Π_Teleop | P[Π_PI better] (AUC) [95 % trial bootstrap] | minutes |")
+    w("|---|---|---|---|---|---|---|")
+    pairs = []
+    rows = {}
+    for st in studies:
+        sc = {k: _folder_scores(st.folder(k)) for k in ("pi", "teleop", "eval_pi", "eval_teleop")}
+        rows[st.seed] = sc
+        a, b = sc["eval_pi"], sc["eval_teleop"]
+        if len(a) and len(b):
+            pairs.append((a, b))
+            lo, hi = bootstrap_auc(a, b)
+            p = f"{auc_better(a, b):.0%} [{lo:.0%}, {hi:.0%}]"
+        else:
+            p = "—"
+        minutes = sum(r.seconds for r in st.records.values()) / 60
+        w(f"| {st.seed} | {_pm(sc['pi'])} | {_pm(sc['teleop'])} | {_pm(a)} | {_pm(b)} | {p} | {minutes:.0f} |")
+    w("")
+    w("## Π_PI against Π_Teleop over the seeds\n")
+    if len(pairs) == len(studies) and pairs:
+        est, lo, hi = seeds_auc(pairs)
+        a_all = np.concatenate([p[0] for p in pairs])
+        b_all = np.concatenate([p[1] for p in pairs])
+        g = gaussian_p_better(float(a_all.mean()), float(a_all.std(ddof=1)), float(b_all.mean()),
+                              float(b_all.std(ddof=1))) if len(a_all) > 1 and len(b_all) > 1 else math.nan
+        w("| | ours | paper |")
+        w("|---|---|---|")
+        w(f"| Π_PI σ, all seeds' trials | {_pm(a_all)} (n {len(a_all)}) | "
+          f"{paper.DATASETS[paper.ACT_PI].mean:.0f} ± {paper.DATASETS[paper.ACT_PI].sd:.0f} |")
+        w(f"| Π_Teleop σ, all seeds' trials | {_pm(b_all)} (n {len(b_all)}) | "
+          f"{paper.DATASETS[paper.ACT_TELEOP].mean:.0f} ± {paper.DATASETS[paper.ACT_TELEOP].sd:.0f} |")
+        w(f"| P[Π_PI better], mean of the seeds' AUCs, 95 % two-level bootstrap | {est:.0%} [{lo:.0%}, {hi:.0%}] | "
+          f"{paper.P_PI_BETTER:.0%} (Gaussian, one seed) |")
+        w(f"| P[Π_PI better], Gaussian on the pooled trials | {_fmt(g * 100, '.0f')}% | {paper.P_PI_BETTER:.0%} |")
+        w("")
+        w("How the interval is computed: each of 2,000 replicates draws as many seeds as were run, with "
+          "replacement; within every drawn seed it resamples that seed's Π_PI and Π_Teleop evaluation trials with "
+          "replacement and computes their AUC (P[a Π_PI trial scores lower σ than a Π_Teleop trial], ties ½); "
+          "the replicate is the mean over the drawn seeds. The 2.5 and 97.5 percentiles of the replicates are the "
+          "interval, so both the seed-to-seed spread (datasets, training) and the trial-to-trial spread within an "
+          f"evaluation widen it. With {len(studies)} seed(s) the seed level has few distinct draws: the interval "
+          "is a rough one.\n")
+        n_better = sum(1 for a, b in pairs if a.mean() < b.mean())
+        w(f"Π_PI has the lower mean σ in {n_better} of {len(pairs)} seeds.\n")
+    else:
+        w("Not every seed has evaluation trials of both policies yet (run the same command to continue).\n")
+    if runner.plan.budgets:
+        w(_budget_section(studies, figs))
+    w(f"The rollout analysis below is seed {first.seed}'s; every seed's report (`seed-<s>/report.md`) has its own.\n")
+    w(_rollout_section(first, figs))
+    w("## Stages\n")
+    w("| seed | stage | seconds | summary |")
+    w("|---|---|---|---|")
+    for st in studies:
+        for stage, rec in st.records.items():
+            summ = ", ".join(f"{k} {v}" for k, v in rec.summary.items())
+            w(f"| {st.seed} | {stage} | {rec.seconds:.0f} | {summ} |")
+    w("")
+    w("## Reproducibility\n")
+    w("Stage seeds of study seed s: manual 10s, PI 10s+1, teleop 10s+2, evaluations 10s+3, constant speed 10s+5; "
+      f"ACT training seed s. Software {__version__}. Run again with the same command to keep finished stages.\n")
+    w("<details><summary>effective config</summary>\n\n```toml")
+    w(runner.cfg.to_toml().rstrip())
+    w("```\n</details>\n")
+    path = out / "report.md"
+    path.write_text("\n".join(lines), encoding="utf-8")
+    return path

@@ -358,6 +358,44 @@ def bootstrap_auc(a: Sequence[float], b: Sequence[float], reps: int = BOOTSTRAP_
     return (float(lo), float(hi))
 
 
+def seeds_auc(pairs: Sequence[tuple[Sequence[float], Sequence[float]]], reps: int = BOOTSTRAP_REPS,
+              seed: int = BOOTSTRAP_SEED, level: float = 0.95) -> tuple[float, float, float]:
+    """P[A better than B] over several study seeds, with an interval for seed *and* trial variance.
+
+    ``pairs`` holds, per seed, the scores of A's and of B's trials (each seed trained its own
+    pair of policies).  The estimate is the mean of the per-seed AUCs (:func:`auc_better`): the
+    chance that, for a seed drawn at random, a trial of its A beats a trial of its B.  The interval
+    is a two-level percentile bootstrap: each of ``reps`` replicates draws as many seeds as there
+    are, with replacement, then resamples each drawn seed's A and B trials with replacement, and
+    averages the drawn seeds' AUCs -- so the spread between seeds (datasets and training) and the
+    spread between the trials within one evaluation both widen it.  With one seed it is
+    :func:`bootstrap_auc`'s interval; with few seeds the seed level is coarse (3 seeds give 10
+    distinct draws).  Returns (estimate, low, high); NaNs when a seed has no trials of A or B.
+    """
+    groups = [(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)) for a, b in pairs]
+    if not groups or any(len(a) == 0 or len(b) == 0 for a, b in groups) or reps < 1:
+        return (math.nan, math.nan, math.nan)
+    estimate = float(np.mean([auc_better(a, b) for a, b in groups]))
+    rng = np.random.default_rng(seed)
+    n_seeds = len(groups)
+    # every drawn slot (replicate r, slot j) gets its own trial resample of the seed it draws
+    drawn = rng.integers(0, n_seeds, (reps, n_seeds))
+    stats = np.zeros(reps)
+    for s, (a, b) in enumerate(groups):
+        slots = np.argwhere(drawn == s)                 # (replicate, slot) pairs that drew seed s
+        if not len(slots):
+            continue
+        k = (a[:, None] < b[None, :]).astype(np.float64) + 0.5 * (a[:, None] == b[None, :])
+        wa = _resample_counts(rng, len(a), len(slots))
+        wb = _resample_counts(rng, len(b), len(slots))
+        auc = np.einsum("ri,ri->r", wa @ k, wb) / (len(a) * len(b))
+        np.add.at(stats, slots[:, 0], auc)
+    stats /= n_seeds
+    tail = (1.0 - level) / 2.0
+    lo, hi = np.quantile(stats, [tail, 1.0 - tail])
+    return (estimate, float(lo), float(hi))
+
+
 def _resample_counts(rng: np.random.Generator, n: int, reps: int) -> np.ndarray:
     """(reps, n) float array: how often each of n items is drawn in each of ``reps``
     resamples of size n with replacement."""

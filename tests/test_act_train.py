@@ -148,6 +148,33 @@ def test_resume_continues_exactly(act_data, tmp_path):
     assert load_checkpoint(split_run / "last.pt").meta["step"] == 6
 
 
+def test_a_budget_snapshot_is_the_shorter_run(act_data, tmp_path):
+    """The checkpoint kept at step k of a longer run is the best.pt of a k-step run (no lr schedule)."""
+    from squeezelab.training.act import snapshot_dir
+
+    long_run = tmp_path / "long"
+    train_tiny(act_data, long_run, steps=6, val_every=1, save_every=6, dropout=0.1, snapshots=(2, 3))
+    short = tmp_path / "short"
+    train_tiny(act_data, short, steps=3, val_every=1, save_every=6, dropout=0.1)
+    a, b = _weights(snapshot_dir(long_run, 3) / "best.pt"), _weights(short / "best.pt")
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    assert (snapshot_dir(long_run, 2) / "best.pt").is_file()
+    assert load_checkpoint(long_run / "last.pt").meta["step"] == 6
+    # Resuming past a budget it never kept is refused; one it ends on is kept on resume.
+    with pytest.raises(TrainError, match=r"budget\(s\) \[1\].*fresh --out"):
+        train_tiny(act_data, long_run, steps=8, resume=True, snapshots=(1, 8))
+    train_tiny(act_data, short, steps=5, resume=True, snapshots=(3, 5))
+    c = _weights(snapshot_dir(short, 3) / "best.pt")
+    for k in b:
+        torch.testing.assert_close(c[k], b[k], rtol=0, atol=0, msg=k)
+    assert (snapshot_dir(short, 5) / "best.pt").is_file()
+    with pytest.raises(TrainError, match="outside"):
+        train_tiny(act_data, tmp_path / "x", steps=3, snapshots=(4,))
+    with pytest.raises(TrainError, match="multiples of val_every"):
+        train_tiny(act_data, tmp_path / "y", steps=6, val_every=2, snapshots=(3,))
+
+
 def test_resume_needs_last_pt_and_the_same_data(act_data, act_ckpt, tmp_path):
     with pytest.raises(TrainError, match="no last.pt"):
         train_tiny(act_data, tmp_path / "empty", steps=2, resume=True)

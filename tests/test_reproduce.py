@@ -55,3 +55,75 @@ def test_the_study_runs_every_stage_writes_the_report_and_resumes(tmp_path):
     bigger = StudyPlan(**{**TINY_PLAN.__dict__, "eval_trials": 3})
     changed = Study(tiny_cfg(), out, bigger, seed=0, console=console, quiet=True)
     assert [s for s in STAGES if not changed.is_done(s)] == ["eval_pi", "eval_teleop", "report"]
+
+
+def test_seeds_and_a_budget_curve(tmp_path):
+    """Two seeds, each a whole study with a budget curve; the report over them; adding a budget
+    continues the trainings and evaluates only the new budget."""
+    from squeezelab.reproduce import SeedStudies
+    from squeezelab.training.act import snapshot_dir
+
+    out = tmp_path / "seeds"
+    console = Console(file=open(tmp_path / "log.txt", "w"), width=120)
+    plan = StudyPlan(**{**TINY_PLAN.__dict__, "budgets": (3, 6)})
+    cfg = tiny_cfg()
+    cfg.agents.act.runtime = "torch"          # no OpenVINO conversion per evaluation: 12 of them here
+    runner = SeedStudies(cfg, out, plan, [0, 1], console, quiet=True)
+    report = runner.run().read_text()
+    for s in (0, 1):
+        st = out / f"seed-{s}"
+        assert (st / "report.md").exists()
+        assert (snapshot_dir(st / "ckpt_pi", 3) / "best.pt").exists()
+        assert list((st / "eval_teleop-b3").glob("episode_*.hdf5"))
+    # different seeds drew different demonstrations
+    import h5py
+    with h5py.File(out / "seed-0" / "pi" / "episode_0000.hdf5") as a, \
+            h5py.File(out / "seed-1" / "pi" / "episode_0000.hdf5") as b:
+        assert a.attrs["p_init"] != b.attrs["p_init"]
+    assert "| 0 |" in report and "| 1 |" in report
+    assert "two-level bootstrap" in report and "## Training-budget curve" in report
+    assert "| 3 | 24 |" in report and "| 6 | 48 |" in report            # steps, samples seen (batch 8)
+    assert (out / "figures" / "budget_curve.png").stat().st_size > 1000
+
+    # a third budget: the trainings continue to 9 steps; only the new budget's evaluations run
+    more = StudyPlan(**{**TINY_PLAN.__dict__, "budgets": (3, 6, 9)})
+    again = SeedStudies(cfg, out, more, [0], console, quiet=True)
+    todo = [s for s in again.studies[0].stages if not again.studies[0].is_done(s)]
+    assert todo == ["train_pi", "train_teleop", "eval_pi-b9", "eval_teleop-b9", "report"]
+    mtime = next((out / "seed-0" / "eval_pi-b3").glob("episode_*.hdf5")).stat().st_mtime_ns
+    again.run()
+    assert next((out / "seed-0" / "eval_pi-b3").glob("episode_*.hdf5")).stat().st_mtime_ns == mtime
+    assert (snapshot_dir(out / "seed-0" / "ckpt_teleop", 9) / "best.pt").exists()
+
+
+def test_profiles_seeds_and_budgets_parse():
+    from squeezelab.reproduce import PROFILES, parse_budgets, parse_seeds
+
+    assert parse_seeds("3") == [0, 1, 2] and parse_seeds("3", base=5) == [5, 6, 7]
+    assert parse_seeds("0,4,7") == [0, 4, 7] and parse_seeds("4,") == [4]
+    for bad in ("", "a", "1,1", "-1"):
+        with pytest.raises(ValueError, match="--seeds"):
+            parse_seeds(bad)
+    assert parse_budgets("auto", PROFILES["cpu"]) == (500, 1000, 2500, 10000)
+    assert parse_budgets("2500,1000,10000", PROFILES["cpu"]) == (1000, 2500, 10000)
+    for bad in ("1000", "x,2", "0,5"):
+        with pytest.raises(ValueError, match="--budget-curve"):
+            parse_budgets(bad, PROFILES["cpu"])
+    assert PROFILES["paper"].device == "cuda" and "rig.camera.width=480" in PROFILES["paper"].sets
+
+
+def test_reproduce_cli_refuses_in_one_line(tmp_path):
+    from typer.testing import CliRunner
+
+    from squeezelab.cli import app
+
+    r = CliRunner().invoke(app, ["reproduce", "--out", str(tmp_path / "s"), "--profile", "nope"])
+    assert r.exit_code == 2 and "--profile 'nope'" in r.output
+    r = CliRunner().invoke(app, ["reproduce", "--out", str(tmp_path / "s"), "--seeds", "1,1"])
+    assert r.exit_code == 2 and "given twice" in r.output
+    r = CliRunner().invoke(app, ["reproduce", "--out", str(tmp_path / "s"), "--budget-curve", "100,300"])
+    assert r.exit_code == 2 and "multiples of agents.act.val_every" in r.output
+    if not torch.cuda.is_available():
+        r = CliRunner().invoke(app, ["reproduce", "--out", str(tmp_path / "s"), "--profile", "paper"])
+        assert r.exit_code == 2 and "no CUDA GPU" in r.output and "--device cpu" in r.output
+    assert not (tmp_path / "s" / "study.json").exists()

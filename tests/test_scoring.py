@@ -340,3 +340,28 @@ def test_single_trial_group_has_no_gaussian_but_has_auc() -> None:
     rep = build_report([_score("pi", 30.0), _score("pi", 40.0, i=1), _score("teleop", 120.0, i=2)], reps=200)
     (pair,) = rep.pairs
     assert math.isnan(pair.gaussian_p) and pair.auc == 1.0
+
+
+def test_seeds_auc_pools_seeds_and_widens_with_seed_spread():
+    from squeezelab.scoring import auc_better, bootstrap_auc, seeds_auc
+
+    rng = np.random.default_rng(3)
+    a = rng.normal(50, 10, 30)
+    b = rng.normal(70, 10, 30)
+    # one seed: the estimate is the AUC, the interval close to the plain bootstrap's
+    est, lo, hi = seeds_auc([(a, b)], reps=4000)
+    assert est == pytest.approx(auc_better(a, b))
+    blo, bhi = bootstrap_auc(a, b, reps=4000)
+    assert lo == pytest.approx(blo, abs=0.03) and hi == pytest.approx(bhi, abs=0.03)
+    # three seeds that agree vs three that disagree, same pooled trials: the estimate is the mean of
+    # the per-seed AUCs, and disagreement between seeds widens the interval
+    agree = [(a[i::3], b[i::3]) for i in range(3)]
+    flipped = [(a[0::3], b[0::3]), (b[1::3], a[1::3]), (a[2::3], b[2::3])]
+    e1, lo1, hi1 = seeds_auc(agree, reps=4000)
+    e2, lo2, hi2 = seeds_auc(flipped, reps=4000)
+    assert e1 == pytest.approx(np.mean([auc_better(x, y) for x, y in agree]))
+    assert e2 == pytest.approx(np.mean([auc_better(x, y) for x, y in flipped]))
+    assert hi2 - lo2 > 2 * (hi1 - lo1)
+    assert lo1 <= e1 <= hi1 and lo2 <= e2 <= hi2
+    # a seed without trials of one side gives NaNs, not a number
+    assert all(np.isnan(seeds_auc([(a, b), ([], b)])))

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 import os
+import shutil
 import signal
 import time
 from contextlib import contextmanager
@@ -60,6 +61,12 @@ class TrainError(ValueError):
     """A training run that cannot start (bad resume, bad backbone file); one line."""
 
 
+def snapshot_dir(out: Path, step: int) -> Path:
+    """Where :attr:`TrainOptions.snapshots` keeps the checkpoint of a ``step``-step budget (a folder
+    an agent loads like any checkpoint folder)."""
+    return Path(out) / f"budget-{step:07d}"
+
+
 @dataclass
 class TrainOptions:
     datasets: list[Path]
@@ -73,6 +80,10 @@ class TrainOptions:
     console: Console | None = None
     #: called as progress(step, total) after every step (e.g. by `squeezelab reproduce`'s display)
     progress: Callable[[int, int], None] | None = None
+    #: training budgets to keep on the way: at each of these steps the run validates and copies the
+    #: best checkpoint so far to ``OUT/budget-<step>/best.pt`` -- what a run of that many steps gives
+    #: (the optimiser has no schedule, so the first k steps of a longer run *are* a k-step run)
+    snapshots: tuple[int, ...] = ()
 
 
 @dataclass
@@ -262,9 +273,15 @@ def train(opts: TrainOptions) -> TrainResult:
     console = opts.console or Console(stderr=True)
     device = resolve_device(opts.device)
     dist = Dist.from_env(device.type)
+    # Subnormal floats (below 1.2e-38: Adam's second moments of tiny gradients) take a slow path in
+    # the CPU's arithmetic; flushing them to zero makes a step ~8 % faster on a 2-core AVX2 CPU
+    # (96x128) and changes nothing a float32 model can represent above that.
+    flushed = device.type == "cpu" and torch.set_flush_denormal(True)
     try:
         return _train(opts, console, device, dist)
     finally:
+        if flushed:
+            torch.set_flush_denormal(False)
         dist.close()
 
 
@@ -402,6 +419,32 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
         if dist.main:
             save_checkpoint(out / BEST, model.state_dict(), meta_now("best", loss))
 
+    snapshots = set(opts.snapshots)
+
+    def save_snapshot(loss: float) -> None:
+        """The budget's checkpoint: the best so far (the weights now when there is no validation)."""
+        folder = snapshot_dir(out, step)
+        if val_ds is None or not best_written:
+            save_checkpoint(folder / BEST, model.state_dict(), {**meta_now("best", loss), "budget_steps": step})
+            return
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = folder / (BEST + ".tmp")
+        shutil.copyfile(out / BEST, tmp)
+        os.replace(tmp, folder / BEST)
+
+    bad = sorted(k for k in snapshots if k < 1 or k > total_steps)
+    if bad:
+        raise TrainError(f"budget(s) {bad} outside 1..{total_steps} steps")
+    # A k-step run validates at the multiples of val_every and at k; a budget on that grid sees
+    # exactly those validations on the way, so its best checkpoint is the k-step run's.
+    off_grid = sorted(k for k in snapshots if k % cfg.val_every and k != total_steps)
+    if off_grid:
+        raise TrainError(f"budget(s) {off_grid} are not multiples of val_every ({cfg.val_every})")
+    missed = sorted(k for k in snapshots if k < step and not (snapshot_dir(out, k) / BEST).is_file())
+    if missed:
+        raise TrainError(f"budget(s) {missed}: {out} is already at step {step} without them; "
+                         "train those budgets in a fresh --out")
+
     if dist.main:
         out.mkdir(parents=True, exist_ok=True)
         n_reg = sum(t.steps for t in trials)
@@ -420,6 +463,9 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
 
     # batches are assembled in a background thread while the step computes (sampler state per batch)
     loader = Prefetcher(train_ds, sampler, depth=2, convert=lambda b: _to(b, device)) if step < total_steps else None
+    if dist.main and step in snapshots and not (snapshot_dir(out, step) / BEST).is_file():
+        # resumed exactly at a budget that an earlier run (without that budget) ended on
+        save_snapshot(float(ckpt.meta.get("train_loss", math.nan)) if ckpt is not None else math.nan)
     stop = StopFlag()
     loss_value = float("nan")
     interrupted = False
@@ -453,6 +499,7 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
                 if opts.progress is not None and dist.main:
                     opts.progress(step, total_steps)
                 last_step = step == total_steps
+                snap = step in snapshots            # a multiple of val_every: validated below
                 if dist.main and (step % cfg.val_every == 0 or last_step):
                     entry = {"step": float(step), "loss": loss_value, "l1": float(losses["l1"].detach()),
                              "kl": float(losses["kl"].detach())}
@@ -474,6 +521,8 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
                         history.append(entry)
                 if dist.main and (step % cfg.save_every == 0 or last_step):
                     save_last(loss_value)
+                if dist.main and snap:
+                    save_snapshot(loss_value)
             seconds = time.perf_counter() - t_start
     finally:
         if loader is not None:

@@ -61,5 +61,6 @@ def train_tiny(data: Path, out: Path, **kw):
     steps = kw.pop("steps", None)
     resume = kw.pop("resume", False)
     pretrained = kw.pop("pretrained_backbone", None)
+    snapshots = tuple(kw.pop("snapshots", ()))
     return train(TrainOptions(datasets=[data], out=out, cfg=tiny(**kw), steps=steps, resume=resume,
-                              pretrained_backbone=pretrained, quiet=True))
+                              pretrained_backbone=pretrained, quiet=True, snapshots=snapshots))
