@@ -6,8 +6,13 @@ grasp, lift, invert, settle, refill check, regulate) whose agent is
 :class:`IdentAgent`; everything it learns comes from the trial's file and the
 devices' streams, never from the simulator.
 
-The experiment (one trial, at most ``TuneSettings.duration_s`` of regulation, 45 s by default):
+The experiment (one trial, at most ``TuneSettings.duration_s`` of regulation, 45 s by default,
+after ``TuneSettings.settle_probe_s``, 15 s, resting inverted):
 
+0. **rest** (the protocol's SETTLE, longer): after inverting, the bottle rests unsqueezed while
+   the pressure and the scale are recorded -- how ``P_rest`` settles as the liquid drips down to
+   the pressure it holds at (:func:`choose_settle` picks ``protocol.settle_s`` from it, and what
+   dripped gives the liquid's column over the opening);
 1. **quiet** (1 s): the gripper holds still; the pressure noise is measured;
 2. **squeeze** at the protocol's squeeze speed to the working point
    ``P_rest + offset`` (the current setpoint offset, 1.2 kPa by default);
@@ -26,8 +31,10 @@ output error (grid over the time constant and the delay, least squares for the
 gain); the PI gains follow Skogestad's SIMC rule (:func:`simc`); the flows at
 the two levels (slopes of the scale readings) give a local power law of the
 flow against the pressure at the opening, from which the setpoint offset for
-the target flow follows, aimed at the middle of the bottle's remaining life
-(the head at rest falls as the bottle empties).  ``docs/tuning.md`` has the
+the target flow follows, aimed at the median trial of the bottle's remaining
+life (the head at rest falls as the bottle empties, but not below the pressure
+the liquid drips down to while its column is higher).  The validation's trials
+then refine the offset (:func:`refine_offset`).  ``docs/tuning.md`` has the
 formulas and the references.
 
 It refuses (:class:`TuneRefused`, one line) when the response cannot be
@@ -93,11 +100,27 @@ class TuneSettings:
     max_offset_pa: float = 8000.0         # no setpoint offset above this (safety of the bottle)
     tauc_over_theta: float = 1.0          # SIMC "tight control": tau_c = theta
     alpha_decades: float = 10.0           # integral back-off this many integral times slow
-    refine_rounds: int = 1                # validations that may correct the offset (median flow) ...
-    refine_tol: float = 0.1               # ... when it is further than this share from the target,
-    refine_step: tuple[float, float] = (0.7, 1.4)   # ... by at most these factors
+    refine_rounds: int = 2                # validations that may correct the offset (median flow) ...
+    refine_tol: float = 0.1               # ... when it is further than this share from the target
+    refine_step: tuple[float, float] = (0.7, 1.4)   # ... (or a trial timed out), by at most these factors;
+    refine_min_flow_margin: float = 1.3   # ... every trial fed at least this x s_max / max_duration ...
+    refine_median_max: float = 1.15       # ... as far as a median of this x the target allows
+    # Opt-in (off by default: it changes what the refill check calls empty): raise
+    # protocol.empty_threshold_pa to the head at rest below which the validation's own flow law gives
+    # less than the refinement's floor flow (docs/tuning.md, "What does not meet the targets").
+    refill_for_flow: bool = False
     min_fit_r2: float = 0.4
     min_swing_noise: float = 3.0          # the relay's swing must reach this x the noise
+    # The settling of P_rest after inverting (the drip down to the yield pressure): the
+    # identification waits ``settle_probe_s`` inverted and records the rest pressure; the tuned
+    # ``protocol.settle_s`` is the first time (never below the configured one, at most
+    # ``settle_max_s``) from which P_rest drifts by less than ``settle_tol_pa`` over the next
+    # ``settle_horizon_s`` (docs/tuning.md, "The settle time").
+    settle_probe_s: float = 15.0
+    settle_max_s: float = 15.0
+    settle_horizon_s: float = 5.0
+    settle_flow_share: float = 0.1        # tolerance: the drift that moves the flow by this share ...
+    settle_noise: float = 1.0             # ... but at least this x the pressure noise (sd)
 
 
 # ---------------------------------------------------------------------------
@@ -482,6 +505,92 @@ def simc(model: Model, ts: float, s: TuneSettings | None = None) -> dict[str, fl
 
 
 # ---------------------------------------------------------------------------
+# The settling of the rest pressure after inverting
+# ---------------------------------------------------------------------------
+
+
+@dataclass
+class SettleChoice:
+    """The settle time chosen from the rest pressure recorded after inverting (:func:`choose_settle`)."""
+
+    settle_s: float          # the tuned protocol.settle_s
+    p_rest: float            # the rest pressure read there (mean over the protocol's average_s), Pa
+    drift_pa: float          # how far it still moves over the next horizon (the rule's measure), Pa
+    tol_pa: float            # the tolerance the rule applied, Pa
+    peak_pa: float           # the highest rest pressure of the record (moving mean), Pa
+    end_pa: float            # the rest pressure at the end of the record, Pa
+    capped: bool             # no time within the bound met the tolerance: settle_s is the bound
+    record_s: float          # length of the record, s
+
+
+def _mean_in(t: np.ndarray, p: np.ndarray, t0: float, t1: float) -> float:
+    k = (t >= t0) & (t <= t1)
+    return float(np.mean(p[k])) if k.any() else math.nan
+
+
+def _slope_in(t: np.ndarray, p: np.ndarray, t0: float, t1: float) -> float:
+    k = (t >= t0) & (t <= t1)
+    if k.sum() < 4 or np.ptp(t[k]) <= 0:
+        return 0.0
+    return float(np.polyfit(t[k], p[k], 1)[0])
+
+
+def settle_drift(t: np.ndarray, p: np.ndarray, at: float, horizon_s: float, average_s: float) -> float:
+    """How far the rest pressure read at ``at`` (mean over ``average_s``) still moves within the
+    next ``horizon_s``: the largest deviation of the later ``average_s`` means from it, over the part
+    of the horizon the record covers; beyond the record's end the pressure is carried on at the
+    slope of its last 3 s (at most ``horizon_s``)."""
+    t_end = float(t[-1])
+    p0 = _mean_in(t, p, at, at + average_s)
+    step = 0.5 * average_s
+    dev = 0.0
+    last = min(at + horizon_s, t_end - average_s)
+    for a in np.arange(at + step, last + 1e-9, step):
+        dev = max(dev, abs(_mean_in(t, p, a, a + average_s) - p0))
+    beyond = at + horizon_s - max(last, at)
+    if beyond > 1e-9:
+        p_last = _mean_in(t, p, max(last, at), max(last, at) + average_s)
+        slope = _slope_in(t, p, t_end - min(3.0, horizon_s), t_end)
+        dev = max(dev, abs(p_last + slope * beyond - p0))
+    return float(dev)
+
+
+def choose_settle(t: Any, p: Any, tol_pa: float, *, s_min: float, s_max: float, horizon_s: float = 5.0,
+                  average_s: float = 0.5, step_s: float = 0.25) -> SettleChoice:
+    """The settle time: the first ``S`` in ``[s_min, s_max]`` (a ``step_s`` grid) from which the rest
+    pressure, read as the protocol reads it (mean over ``average_s`` from ``S``), moves by less than
+    ``tol_pa`` over the next ``horizon_s`` (:func:`settle_drift`); ``s_max`` when none does.
+
+    ``t`` counts from the end of the arm's inverting move (where ``protocol.settle_s`` starts),
+    ``p`` the pressure readings then, while the bottle rests inverted and unsqueezed."""
+    t = np.asarray(t, dtype=np.float64)
+    p = np.asarray(p, dtype=np.float64)
+    ok = np.isfinite(t) & np.isfinite(p)
+    t, p = t[ok], p[ok]
+    s_max = max(s_max, s_min)
+    if len(t) < 10 or t[-1] < s_min + average_s:
+        p0 = _mean_in(t, p, t[-1] - average_s, t[-1]) if len(t) else math.nan
+        return SettleChoice(s_min, p0, math.nan, tol_pa, p0, p0, False, float(t[-1]) if len(t) else 0.0)
+    t_end = float(t[-1])
+    chosen, drift, capped = s_max, math.nan, True
+    for s_ in np.arange(s_min, s_max + 1e-9, step_s):
+        if s_ + average_s > t_end:
+            break
+        d = settle_drift(t, p, float(s_), horizon_s, average_s)
+        if d <= tol_pa:
+            chosen, drift, capped = float(s_), d, False
+            break
+    read_at = min(chosen, t_end - average_s)
+    if capped:
+        drift = settle_drift(t, p, read_at, horizon_s, average_s)
+    means = [_mean_in(t, p, a, a + average_s) for a in np.arange(float(t[0]), t_end - average_s + 1e-9,
+                                                                    0.5 * average_s)]
+    return SettleChoice(settle_s=float(round(chosen, 2)), p_rest=_mean_in(t, p, read_at, read_at + average_s),
+                        drift_pa=float(drift), tol_pa=float(tol_pa), peak_pa=float(np.nanmax(means)),
+                        end_pa=_mean_in(t, p, t_end - average_s, t_end), capped=capped, record_s=t_end)
+
+
+# ---------------------------------------------------------------------------
 # Analysis of the identification trial
 # ---------------------------------------------------------------------------
 
@@ -501,6 +610,10 @@ class Identification:
     rig_seconds: float
     file: str = ""
     notes: list[str] = field(default_factory=list)
+    settle: SettleChoice | None = None       # the settle time chosen from the rest pressure's record
+    probe_s: float = 0.0                      # how long the bottle rested inverted for that record (s)
+    column_pa: float = math.nan               # the liquid's column over the opening (P_rest + drip / C)
+    head_mid_pa: float = math.nan             # the head the offset aims at (the median trial's)
 
 
 def _scale_slope(t: np.ndarray, g: np.ndarray, t0: float, t1: float) -> float:
@@ -510,8 +623,13 @@ def _scale_slope(t: np.ndarray, g: np.ndarray, t0: float, t1: float) -> float:
     return float(np.polyfit(t[k], g[k], 1)[0])
 
 
-def analyse(ep: Any, agent: IdentAgent, cfg: Config, s: TuneSettings) -> Identification:
-    """Everything the tune prints, from the identification trial's file (and the agent's phase marks)."""
+def analyse(ep: Any, agent: IdentAgent, cfg: Config, s: TuneSettings,
+            settle_trace: tuple[np.ndarray, np.ndarray] | None = None,
+            drip: tuple[np.ndarray, np.ndarray] | None = None) -> Identification:
+    """Everything the tune prints, from the identification trial's file (and the agent's phase marks);
+    ``settle_trace`` is the rest pressure recorded after inverting (time since the inverting move
+    ended, pressure), from which the settle time is chosen; ``drip`` the scale meanwhile (same
+    times, grams since before inverting): what dripped while P_rest settled."""
     a = ep.attrs
     ts = 1.0 / float(a.get("rate_hz", cfg.protocol.rate_hz))
     p_rest, p_up = float(a["p_rest"]), float(a.get("p_upright", math.nan))
@@ -591,6 +709,11 @@ def analyse(ep: Any, agent: IdentAgent, cfg: Config, s: TuneSettings) -> Identif
         m_fit = math.log(q2 / q1) / math.log(g2 / g1)
         if 0.5 <= m_fit <= 5.0:
             m = m_fit
+        elif m_fit > 0:
+            # A steep law (a yield stress: the two levels close together in pressure, far apart in
+            # flow) or a flat one: the nearer bound, not the Newtonian-ish default.
+            m = 5.0 if m_fit > 5.0 else 0.5
+            notes.append(f"flow exponent {m_fit:.2f} out of range; {m:g} taken")
         else:
             notes.append(f"flow exponent {m_fit:.2f} out of range; {m:g} assumed")
     # The leak: at the working point the squeeze's volume rate balances the outflow,
@@ -627,9 +750,39 @@ def analyse(ep: Any, agent: IdentAgent, cfg: Config, s: TuneSettings) -> Identif
         raise TuneRefused("no flow: the scale did not see the liquid at either level")
     g_ref, q_ref = min(flows, key=lambda gq: abs(math.log(gq[1] / target)))
     g_star = g_ref * (target / q_ref) ** (1.0 / m)
-    # Aim at the middle of the bottle's remaining life: the head at rest falls from its
-    # value now to the refill check's threshold as the bottle empties.
-    h_mid = 0.5 * (head + cfg.protocol.empty_threshold_pa) if math.isfinite(head) else 0.0
+    # The settle time: P_rest enters the setpoint one to one, and a change dP of the pressure at
+    # the opening moves the flow by m dP / g*; wait until P_rest drifts by less than what moves the
+    # flow by settle_flow_share (but at least the sensor's noise) over the next few seconds.
+    settle, probe_s = None, 0.0
+    if settle_trace is not None and len(settle_trace[0]) >= 10:
+        tol = max(s.settle_noise * agent.noise_pa, s.settle_flow_share * g_star / m)
+        s_min = cfg.protocol.settle_s
+        settle = choose_settle(settle_trace[0], settle_trace[1], tol, s_min=s_min,
+                               s_max=max(min(s.settle_max_s, s.settle_probe_s), s_min),
+                               horizon_s=s.settle_horizon_s, average_s=cfg.protocol.average_s)
+        probe_s = float(settle_trace[0][-1])
+        if math.isfinite(settle.p_rest) and math.isfinite(p_up):
+            head = settle.p_rest - p_up
+        if settle.capped:
+            notes.append(f"P_rest still moves {settle.drift_pa:.0f} Pa within {s.settle_horizon_s:g} s at the "
+                         f"{settle.settle_s:g} s bound (tolerance {settle.tol_pa:.0f} Pa)")
+    # Aim at the middle of the bottle's remaining life.  The liquid's column over the opening falls
+    # from its height now to the refill check's threshold as the bottle empties; P_rest follows it
+    # where it is below the pressure the liquid drips down to, and stays at that pressure above it.
+    # The column is P_rest plus what dripped while it settled, carried to a pressure by the bottle's
+    # compliance (the relay's k' = (dV/dd) / C and the working point's balance (dV/dd) v0 = Q0 give
+    # C = Q0 / (v0 k'), in g/Pa from the scale): the median trial's head is the smaller of the
+    # column's middle and P_rest now.
+    column, drip_g = head, math.nan
+    if drip is not None and settle is not None and math.isfinite(head):
+        drip_g = _mean_in(drip[0], drip[1], settle.settle_s, settle.settle_s + cfg.protocol.average_s)
+        c_g_pa = q1 / (v0 * slope) if math.isfinite(q1) and q1 > 0 and v0 > 0 else math.nan
+        if math.isfinite(drip_g) and math.isfinite(c_g_pa) and c_g_pa > 0 and drip_g > 0:
+            column = head + drip_g / c_g_pa
+    h_mid = min(0.5 * (column + cfg.protocol.empty_threshold_pa), head) if math.isfinite(head) else 0.0
+    if column > head:
+        notes.append(f"{drip_g:.1f} g dripped while P_rest settled: the column is {column:.0f} Pa, P_rest "
+                     f"{head:.0f} Pa over P_upright; the median trial's head is taken as {h_mid:.0f} Pa")
     off = g_star - h_mid
     if off > s.max_offset_pa:
         notes.append(f"the target flow needs {off:.0f} Pa over P_rest; capped at {s.max_offset_pa:.0f} Pa")
@@ -643,7 +796,8 @@ def analyse(ep: Any, agent: IdentAgent, cfg: Config, s: TuneSettings) -> Identif
     return Identification(model=model, gains=gains, noise_pa=float(agent.noise_pa), p_rest=p_rest, p_upright=p_up,
                           head_pa=head, levels=levels, flow_exponent=float(m), setpoint_offset_pa=float(off),
                           relay=relay, rig_seconds=float(t[-1] - t[0]) if len(t) else 0.0,
-                          file=str(ep.path), notes=notes)
+                          file=str(ep.path), notes=notes, settle=settle, probe_s=probe_s,
+                          column_pa=float(column), head_mid_pa=float(h_mid))
 
 
 # ---------------------------------------------------------------------------
@@ -661,19 +815,69 @@ def tune_run_config(cfg: Config, s: TuneSettings) -> Config:
     return out
 
 
+def _settle_probe_protocol(probe_s: float, sink: dict[str, Any]) -> type:
+    """The collection protocol whose SETTLE state rests ``probe_s`` (plus the protocol's
+    ``average_s``) and records the pressure meanwhile into ``sink["trace"]``: (time since the
+    inverting move ended, pressure).  P_rest is then read as the protocol reads it, from the
+    last ``average_s``."""
+    from squeezelab.protocols.collect import CollectProtocol, State
+
+    def grams(rig: Any) -> tuple[float, float]:
+        w = rig.scale.weight.latest()
+        return (float(w.t), float(w.value.grams)) if w is not None else (math.nan, math.nan)
+
+    class SettleProbeProtocol(CollectProtocol):
+        async def invert(self) -> State:
+            sink.setdefault("scale_before", grams(self.rig)[1])     # what the pan held before the drip
+            return await super().invert()
+
+        async def settle(self) -> State:
+            stream = self.rig.pressure.pressure
+            stream.drain()
+            t0 = self.clock.now()
+            ts: list[float] = []
+            ps: list[float] = []
+            scale: list[tuple[float, float]] = []
+            total = probe_s + self.p.average_s
+            while self.clock.now() - t0 < total:
+                await self.clock.sleep(min(0.1, max(total - (self.clock.now() - t0), 1e-3)))
+                for smp in stream.drain():
+                    ts.append(smp.t - t0)
+                    ps.append(float(smp.value))
+                ws, g = grams(self.rig)
+                scale.append((ws - t0, g))
+            t_arr, p_arr = np.array(ts), np.array(ps)
+            sink.setdefault("trace", (t_arr, p_arr))        # the first inversion of the run
+            sink.setdefault("scale", np.array(scale).reshape(-1, 2))
+            k = t_arr >= probe_s
+            self.p_inverted = float(np.mean(p_arr[k])) if k.any() else math.nan
+            return State.REFILL_CHECK
+
+    return SettleProbeProtocol
+
+
 def identify(cfg: Config, workdir: Path, s: TuneSettings | None = None, console: Any = None) -> Identification:
-    """Run the identification trial on the rig the config describes and analyse it."""
-    from squeezelab.session import run_collection
+    """Run the identification trial on the rig the config describes and analyse it.
+
+    The trial is the collection protocol's, except that after inverting the bottle rests
+    ``s.settle_probe_s`` while the rest pressure is recorded (the settle time's rule)."""
+    from squeezelab.session import run_protocol
 
     s = s or TuneSettings()
     run_cfg = tune_run_config(cfg, s)
     agent = IdentAgent(cfg.agents.pi.setpoint_offset_pa, cfg.protocol.squeeze_speed_mm_s, cfg.safety.max_step_mm, s,
                        s_max_g=cfg.protocol.s_max_g)
     folder = workdir / "identify"
-    outcome = asyncio.run(run_collection(
-        run_cfg, agent, folder, trials=1, bottles=1, console=console, live=False,
-        setup=lambda rig: agent.attach_scale(rig.scale), agent_attrs={"tune": "identification"},
-    ))
+    sink: dict[str, Any] = {}
+    probe_s = max(s.settle_probe_s, cfg.protocol.settle_s)
+    proto_cls = _settle_probe_protocol(probe_s, sink)
+
+    def make(rig: Any, dataset: Any, control: Any, rseed: int) -> Any:
+        return proto_cls(run_cfg, rig, agent, dataset, trials=1, bottles=1, control=control, seed=rseed,
+                         agent_attrs={"tune": "identification", "tune_settle_probe_s": probe_s})
+
+    outcome = asyncio.run(run_protocol(run_cfg, folder, make, console=console, live=False,
+                                       setup=lambda rig: agent.attach_scale(rig.scale), trigger=False))
     files = list_episodes(folder)
     if not files and outcome.status.bottles_done:
         raise TuneRefused(f"no response: the refill check found the bottle empty before the identification "
@@ -684,7 +888,10 @@ def identify(cfg: Config, workdir: Path, s: TuneSettings | None = None, console:
     if res.file is None:
         raise TuneRefused("the identification trial did not complete: no file written")
     ep = read_episode(res.file, extra=(AGENT_ACTION,))
-    return analyse(ep, agent, cfg, s)
+    drip = None
+    if "scale" in sink and math.isfinite(sink.get("scale_before", math.nan)):
+        drip = (sink["scale"][:, 0], sink["scale"][:, 1] - sink["scale_before"])
+    return analyse(ep, agent, cfg, s, settle_trace=sink.get("trace"), drip=drip)
 
 
 def tuned_config(cfg: Config, ident: Identification) -> Config:
@@ -696,6 +903,8 @@ def tuned_config(cfg: Config, ident: Identification) -> Config:
     pi["alpha"] = float(f"{ident.gains['alpha']:.5g}")
     pi["setpoint_offset_pa"] = float(round(ident.setpoint_offset_pa))
     data["protocol"]["grasp_width_mm"] = float(cfg.grasp_width_mm)
+    if ident.settle is not None:
+        data["protocol"]["settle_s"] = float(round(ident.settle.settle_s, 2))
     # A start far above a low working point dumps the trial's liquid before regulation settles:
     # the P_init window shrinks with the offset (never grows).
     k = min(1.0, ident.setpoint_offset_pa / cfg.agents.pi.setpoint_offset_pa) \
@@ -759,32 +968,101 @@ def validate(cfg: Config, folder: Path, label: str, trials: int | None, bottles:
                       heads=heads, offsets=offsets)
 
 
-def refine_offset(v: Validation, exponent: float, target: float) -> float:
-    """The setpoint offset that puts the median validation flow on ``target``.
-
-    Each trial's flow is carried to a new offset by the identified local law
-    ``Q ~ (head + offset)^m`` (``head`` = its P_rest - P_upright); the offset is found by
-    bisection on the median of those predictions.  NaN when the trials say nothing."""
-    rows = [(h, o, q) for h, o, q in zip(v.heads, v.offsets, v.flow)
+def _trial_rows(v: Validation) -> list[tuple[float, float, float]]:
+    """(head, offset, flow) of the validation's trials that say something about the flow law."""
+    return [(h, o, q) for h, o, q in zip(v.heads, v.offsets, v.flow)
             if all(math.isfinite(x) for x in (h, o, q)) and q > 0 and h + o > 0]
-    if len(rows) < 2:
-        return math.nan
-    m = min(max(exponent, 0.7), 5.0)
 
+
+def _offset_for_median(rows: list[tuple[float, float, float]], m: float, goal: float) -> float:
+    """Bisection for the offset whose median predicted flow is ``goal`` (within 0.2 .. 4x the median offset)."""
     def median_at(off: float) -> float:
         return float(np.median([q * (max(h + off, 1.0) / (h + o)) ** m for h, o, q in rows]))
 
     o0 = float(np.median([o for _, o, _ in rows]))
     lo, hi = 0.2 * o0, 4.0 * o0
-    if not (median_at(lo) <= target <= median_at(hi)):
-        return lo if median_at(lo) > target else hi
+    if not (median_at(lo) <= goal <= median_at(hi)):
+        return lo if median_at(lo) > goal else hi
     for _ in range(50):
         mid = 0.5 * (lo + hi)
-        if median_at(mid) < target:
+        if median_at(mid) < goal:
             lo = mid
         else:
             hi = mid
     return 0.5 * (lo + hi)
+
+
+def validation_exponent(v: Validation, target: float, span: float = 2.0, min_trials: int = 4) -> float:
+    """The flow law's local exponent ``m`` (``Q ~ (head + offset)^m``) from the validation's own trials:
+    a least-squares slope of log flow against log gauge over the trials whose flow lies within
+    ``span``x of ``target`` (the bottle's life spreads the heads, hence the gauges); NaN with
+    fewer than ``min_trials`` of them, a gauge spread under 5 %, or a slope outside 0.7 .. 5."""
+    rows = [(h + o, q) for h, o, q in _trial_rows(v) if target / span <= q <= target * span]
+    if len(rows) < min_trials:
+        return math.nan
+    lg = np.log([g for g, _ in rows])
+    lq = np.log([q for _, q in rows])
+    if np.ptp(lg) < math.log(1.05):
+        return math.nan
+    m = float(np.polyfit(lg, lq, 1)[0])
+    return m if 0.7 <= m <= 5.0 else math.nan
+
+
+def refine_offset(v: Validation, exponent: float, target: float, *, min_flow: float = math.nan,
+                  max_median: float = math.nan) -> float:
+    """The setpoint offset that puts the median validation flow on ``target``.
+
+    Each trial's flow is carried to a new offset by the identified local law
+    ``Q ~ (head + offset)^m`` (``head`` = its P_rest - P_upright); the offset is found by
+    bisection on the median of those predictions.  With ``min_flow`` (the flow that fills the
+    scale before the timeout) the offset is raised, if need be, until every trial's prediction
+    reaches it -- but never past the offset whose median prediction is ``max_median``: the trials
+    at the end of a bottle, whose head at rest is lower, are fed as far as the median allows.
+    NaN when the trials say nothing."""
+    rows = _trial_rows(v)
+    if len(rows) < 2:
+        return math.nan
+    m = min(max(exponent, 0.7), 5.0)
+    m_v = validation_exponent(v, target)
+    if math.isfinite(m_v):
+        m = m_v
+    off = _offset_for_median(rows, m, target)
+    if math.isfinite(min_flow) and min_flow > 0:
+        need = max((h + o) * (min_flow / q) ** (1.0 / m) - h for h, o, q in rows)
+        if need > off:
+            cap = _offset_for_median(rows, m, max_median) if math.isfinite(max_median) else need
+            off = max(off, min(need, cap))
+    return float(off)
+
+
+def refill_threshold_for_flow(v: Validation, min_flow: float) -> float:
+    """The head at rest (Pa over P_upright) below which a trial at the validation's offset gets less than
+    ``min_flow``: the gauge where the trials' flow crosses ``min_flow`` (log flow interpolated over the
+    gauge ``head + offset``, the trials sorted by gauge), minus the offset.  NaN when no trial's flow is
+    below ``min_flow`` or none above it (nothing to interpolate)."""
+    rows = sorted((h + o, q, o) for h, o, q in _trial_rows(v))
+    if not rows or not any(q < min_flow for _, q, _ in rows) or not any(q >= min_flow for _, q, _ in rows):
+        return math.nan
+    g = np.array([r[0] for r in rows])
+    lq = np.maximum.accumulate(np.log([r[1] for r in rows]))     # the law rises with the pressure
+    k = int(np.argmax(lq >= math.log(min_flow)))
+    if k == 0:
+        return math.nan
+    f = (math.log(min_flow) - lq[k - 1]) / (lq[k] - lq[k - 1]) if lq[k] > lq[k - 1] else 1.0
+    g_min = float(g[k - 1] + f * (g[k] - g[k - 1]))
+    return g_min - float(np.median([r[2] for r in rows]))
+
+
+def validation_score(v: Validation, target: float, sigma_max: float = 35.0,
+                     flow_tol: float = 0.25) -> tuple[int, int, float]:
+    """How well a validation meets the targets, to compare two (larger is better): the number of
+    targets met (σ, median flow, every trial on the scale), then minus the trials not ended on the
+    scale, then minus the median flow's log distance from the target."""
+    x = v.summary()
+    med = x["flow_median"]
+    met = int(x["sigma_mean"] <= sigma_max) + int(abs(med - target) <= flow_tol * target) \
+        + int(x["on_scale"] == x["trials"] > 0)
+    return met, x["on_scale"] - x["trials"], -abs(math.log(med / target)) if med > 0 else -math.inf
 
 
 @dataclass
@@ -795,6 +1073,7 @@ class TuneResult:
     validation: Validation | None = None
     baseline: Validation | None = None
     refinements: list[tuple[float, float]] = field(default_factory=list)   # (offset, median flow) before each
+    settings: TuneSettings | None = None
 
     def checks(self, target_flow: float, sigma_max: float = 35.0, flow_tol: float = 0.25) -> dict[str, bool]:
         """The issue's targets on the validation (empty when it was not run)."""
@@ -833,39 +1112,76 @@ def tune(cfg: Config, *, settings: TuneSettings | None = None, trials: int | Non
         root = Path(workdir) if workdir is not None else Path(tmp)
         ident = identify(run_cfg, root, s, console=console)
         tuned = tuned_config(cfg, ident)
-        result = TuneResult(ident=ident, current=cfg, tuned=tuned)
+        result = TuneResult(ident=ident, current=cfg, tuned=tuned, settings=s)
         if trials != 0:
             result.validation = validate(rig_config_for_tune(tuned), root / "validate-tuned", "tuned", trials,
                                          bottles, console)
+            # The scale must fill before the timeout: the flow that does it, with a margin for the
+            # trial's start (P_init is drawn around P_rest) -- the floor of the refinement.
+            min_flow = s.refine_min_flow_margin * cfg.protocol.s_max_g / cfg.protocol.max_duration_s
             for k in range(s.refine_rounds):
-                med = result.validation.summary()["flow_median"]
-                if not math.isfinite(med) or abs(med - s.target_flow_g_s) <= s.refine_tol * s.target_flow_g_s:
-                    break
                 before = result.validation.summary()
-                if med > s.target_flow_g_s and before["on_scale"] < before["trials"]:
-                    break                # lowering the offset would starve the trials that already time out
-                off = refine_offset(result.validation, ident.flow_exponent, s.target_flow_g_s)
+                med = before["flow_median"]
+                timeouts = before["trials"] - before["on_scale"]
+                if not math.isfinite(med) or (abs(med - s.target_flow_g_s) <= s.refine_tol * s.target_flow_g_s
+                                              and timeouts == 0):
+                    break
+                off = refine_offset(result.validation, ident.flow_exponent, s.target_flow_g_s,
+                                    min_flow=min_flow, max_median=s.refine_median_max * s.target_flow_g_s)
                 if not math.isfinite(off):
                     break
                 old_off = ident.setpoint_offset_pa
                 off = float(min(max(off, s.refine_step[0] * old_off), s.refine_step[1] * old_off, s.max_offset_pa))
+                if abs(off - old_off) < 0.02 * old_off:
+                    ident.notes.append(f"validation flow {med:.2f} g/s at {old_off:.0f} Pa ({before['on_scale']}/"
+                                       f"{before['trials']} on the scale): the refinement finds {off:.0f} Pa, "
+                                       f"no change")
+                    break
                 ident.setpoint_offset_pa = off
                 new_cfg = tuned_config(cfg, ident)
                 v = validate(rig_config_for_tune(new_cfg), root / f"validate-tuned-{k + 1}", "tuned", trials,
                              bottles, console)
                 after = v.summary()
-                if after["on_scale"] < before["on_scale"] or (after["on_scale"] / max(after["trials"], 1)
-                                                              < before["on_scale"] / max(before["trials"], 1)):
+                if validation_score(v, s.target_flow_g_s) <= validation_score(result.validation, s.target_flow_g_s):
                     ident.setpoint_offset_pa = old_off
-                    ident.notes.append(f"validation flow {med:.2f} g/s at {old_off:.0f} Pa; {off:.0f} Pa "
-                                       f"ended fewer trials on the scale ({after['on_scale']}/{after['trials']}): kept")
+                    ident.notes.append(f"validation flow {med:.2f} g/s at {old_off:.0f} Pa ({before['on_scale']}/"
+                                       f"{before['trials']} on the scale); {off:.0f} Pa did no better "
+                                       f"({after['flow_median']:.2f} g/s, {after['on_scale']}/{after['trials']}): kept")
                     break
                 result.refinements.append((old_off, med))
-                ident.notes.append(f"validation flow {med:.2f} g/s at {old_off:.0f} Pa: offset refined to {off:.0f} Pa")
+                ident.notes.append(f"validation flow {med:.2f} g/s at {old_off:.0f} Pa ({before['on_scale']}/"
+                                   f"{before['trials']} on the scale): offset refined to {off:.0f} Pa")
                 result.tuned, result.validation = new_cfg, v
+            if s.refill_for_flow and result.validation.summary()["on_scale"] < result.validation.summary()["trials"]:
+                _refill_for_flow(cfg, ident, result, s, min_flow, root, trials, bottles, console)
             if compare:
                 result.baseline = validate(run_cfg, root / "validate-current", "current", trials, bottles, console)
     return result
+
+
+def _refill_for_flow(cfg: Config, ident: Identification, result: TuneResult, s: TuneSettings, min_flow: float,
+                     root: Path, trials: int | None, bottles: int | None, console: Any) -> None:
+    """Opt-in (``TuneSettings.refill_for_flow``): the refill check calls the bottle empty below the head at
+    which the tuned offset no longer gives ``min_flow``; validated again and kept only if it does better."""
+    v0 = result.validation
+    h_min = refill_threshold_for_flow(v0, min_flow)
+    thr0 = cfg.protocol.empty_threshold_pa
+    if not (math.isfinite(h_min) and h_min > thr0):
+        return
+    data = result.tuned.model_dump()
+    data["protocol"]["empty_threshold_pa"] = float(round(h_min))
+    new_cfg = Config.model_validate(data)
+    new_cfg._source = cfg.source
+    v = validate(rig_config_for_tune(new_cfg), root / "validate-refill", "tuned", trials, bottles, console)
+    before, after = v0.summary(), v.summary()
+    if validation_score(v, s.target_flow_g_s) > validation_score(v0, s.target_flow_g_s) and after["bottles_empty"]:
+        ident.notes.append(f"refill check at {h_min:.0f} Pa (not {thr0:g}): below that head at rest the offset gives "
+                           f"under {min_flow:.2f} g/s ({before['on_scale']}/{before['trials']} -> {after['on_scale']}/"
+                           f"{after['trials']} on the scale)")
+        result.tuned, result.validation = new_cfg, v
+    else:
+        ident.notes.append(f"refill check at {h_min:.0f} Pa did no better ({after['on_scale']}/{after['trials']} on "
+                           f"the scale): kept at {thr0:g} Pa")
 
 
 def write_config(cfg: Config, path: Path, header: str = "") -> None:

@@ -221,7 +221,9 @@ def test_openvino_graph_is_cached_beside_the_checkpoint_by_its_hash(trained_ckpt
     assert {p.name: p.stat().st_mtime_ns for p in cache.iterdir()} == stamp
     rng = np.random.default_rng(5)
     im, s = rng.integers(0, 256, (*CAMERA, 3), dtype=np.uint8), rng.normal(size=13).astype(np.float32)
-    assert np.array_equal(a1.predict_chunk(im, s), a2.predict_chunk(im, s))
+    # the same graph: the same actions to the last bits that matter (two compiled instances of one
+    # graph may split the work differently across threads; on an AVX2 EPYC they differ by ~1e-8)
+    np.testing.assert_allclose(a1.predict_chunk(im, s), a2.predict_chunk(im, s), rtol=0, atol=1e-6)
     # other weights, another key: an edited checkpoint never meets a stale graph
     c = load_checkpoint(ck)
     w = dict(c.weights)

@@ -57,6 +57,7 @@ def test_the_study_runs_every_stage_writes_the_report_and_resumes(tmp_path):
     assert [s for s in STAGES if not changed.is_done(s)] == ["eval_pi", "eval_teleop", "report"]
 
 
+@pytest.mark.timeout(900)          # two whole toy studies and a third budget: ~3 min on 2 idle cores
 def test_seeds_and_a_budget_curve(tmp_path):
     """Two seeds, each a whole study with a budget curve; the report over them; adding a budget
     continues the trainings and evaluates only the new budget."""
@@ -82,7 +83,8 @@ def test_seeds_and_a_budget_curve(tmp_path):
         assert a.attrs["p_init"] != b.attrs["p_init"]
     assert "| 0 |" in report and "| 1 |" in report
     assert "two-level bootstrap" in report and "## Training-budget curve" in report
-    assert "| 3 | 24 |" in report and "| 6 | 48 |" in report            # steps, samples seen (batch 8)
+    batch = cfg.agents.act.batch_size
+    assert f"| 3 | {3 * batch} |" in report and f"| 6 | {6 * batch} |" in report   # steps, samples seen
     assert (out / "figures" / "budget_curve.png").stat().st_size > 1000
 
     # a third budget: the trainings continue to 9 steps; only the new budget's evaluations run

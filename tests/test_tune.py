@@ -107,7 +107,8 @@ def default_tuned(tmp_path_factory):
 def test_tune_on_the_default_bottle_meets_the_targets(default_tuned):
     r = default_tuned
     i = r.ident
-    assert i.rig_seconds <= 60.0
+    assert i.rig_seconds <= 60.0 and i.probe_s <= 16.0
+    assert i.settle is not None and r.tuned.protocol.settle_s == pytest.approx(i.settle.settle_s)
     assert 0 < r.tuned.agents.pi.kp_mm_pa < 0.01 and 0 < r.tuned.agents.pi.ki_mm_pa_s < 0.05
     assert 0.9 < r.tuned.agents.pi.alpha <= 1.0
     # The paper's 1.2 kPa is the working point of this bottle: the offset found is near it.
@@ -144,6 +145,9 @@ def test_cli_writes_a_config_that_loads_and_collects(tmp_path, capsys):
     cfg = load_config(out)
     assert cfg.agents.pi.kp_mm_pa != 4e-4
     assert cfg.protocol.grasp_width_mm == pytest.approx(64.5)
+    # The settle time measured after inverting is written beside the gains (never below the paper's 3 s).
+    assert "settle after inverting" in text and "settle" in out.read_text().splitlines()[1]
+    assert 3.0 <= cfg.protocol.settle_s <= 15.0
     assert main(["collect", "--config", str(out), "--trials", "1", "--out", str(tmp_path / "run"), "-q",
                  "--set", "rig.camera.driver=none"]) == 0
 

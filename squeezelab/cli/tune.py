@@ -29,6 +29,10 @@ def tune(
     keep: Optional[Path] = typer.Option(None, "--keep", help="keep the identification and validation trials here"),
     seed: Optional[int] = typer.Option(None, "--seed", help="random seed (simulator, P_init draws)"),
     realtime: bool = typer.Option(False, "--realtime", help="pace the simulated rig at wall-clock speed"),
+    refill_for_flow: bool = typer.Option(
+        False, "--refill-for-flow",
+        help="raise the refill check's threshold to the head at rest below which the tuned setpoint cannot fill "
+             "the scale before the timeout (changes what 'empty' means; docs/tuning.md)"),
     set_: list[str] = typer.Option([], "--set", help="override a config value: section.key=value (repeatable)"),
 ) -> int:
     """Identify the bottle at its working point (a relay test, ≤ 60 s), fit a model, set Kp, Ki, α
@@ -40,7 +44,7 @@ def tune(
     if not (math.isfinite(target_flow) and target_flow > 0):
         raise typer.BadParameter("must be a flow > 0 g/s", param_hint="--target-flow")
     cfg = config_with_flags(config, seed, realtime, set_)
-    s = TuneSettings(target_flow_g_s=target_flow)
+    s = TuneSettings(target_flow_g_s=target_flow, refill_for_flow=refill_for_flow)
     try:
         result = run_tune(cfg, settings=s, trials=trials, compare=compare, workdir=keep)
     except TuneRefused as e:
@@ -57,7 +61,8 @@ def tune(
         header = (f"# squeezelab tune on {cfg.source} (bottle {cfg.sim.bottle.preset!r}, seed {cfg.seed}):\n"
                   f"# FOPDT K = {i.model.gain_pa_per_mm_s:.4g} Pa per mm/s, tau = {i.model.tau_s:.3g} s, "
                   f"theta = {i.model.theta_s:.3f} s; SIMC tau_c = {i.gains['tauc_s']:.3f} s; "
-                  f"target flow {target_flow:g} g/s (docs/tuning.md)")
+                  f"target flow {target_flow:g} g/s; settle {result.tuned.protocol.settle_s:g} s from the rest "
+                  f"pressure's drift after inverting (docs/tuning.md)")
         write_config(result.tuned, out, header)
         console.print(f"wrote {out} (use it as --config {out})", highlight=False)
     return 0
@@ -78,6 +83,10 @@ def settings_table(result) -> Table:
     lo, hi = cur.protocol.p_init_window_pa
     lo2, hi2 = new.protocol.p_init_window_pa
     t.add_row("P_init window (Pa)", f"{lo:.0f} .. {hi:.0f}", f"{lo2:.0f} .. {hi2:.0f}")
+    t.add_row("settle after inverting (s)", f"{cur.protocol.settle_s:g}", f"{new.protocol.settle_s:g}")
+    if new.protocol.empty_threshold_pa != cur.protocol.empty_threshold_pa:
+        t.add_row("refill check: empty below (Pa)", f"{cur.protocol.empty_threshold_pa:g}",
+                  f"{new.protocol.empty_threshold_pa:g}")
     return t
 
 
@@ -93,8 +102,21 @@ def model_lines(result) -> str:
         f"SIMC: τc = {g['tauc_s']:.3f} s, Kc = {g['kc_mm_s_pa']:.3g} (mm/s)/Pa, τI = {g['ti_s']:.3f} s",
         f"flow: {lv}; exponent {i.flow_exponent:.2f}; head at rest {i.head_pa:.0f} Pa",
     ]
+    st = i.settle
+    if st is not None:
+        lines.append(
+            f"rest pressure after inverting ({st.record_s:.0f} s recorded): peak {st.peak_pa - i.p_upright:.0f} Pa, "
+            f"{st.p_rest - i.p_upright:.0f} Pa at {st.settle_s:g} s, {st.end_pa - i.p_upright:.0f} Pa at the end "
+            f"(over P_upright); settle {st.settle_s:g} s: drift {_f(st.drift_pa, '.0f')} Pa within the next "
+            f"{result_horizon(result):g} s (tolerance {st.tol_pa:.0f} Pa){' — the bound' if st.capped else ''}")
     lines += [f"note: {n}" for n in i.notes]
     return "\n".join(lines)
+
+
+def result_horizon(result) -> float:
+    from squeezelab.tune import TuneSettings
+
+    return (result.settings or TuneSettings()).settle_horizon_s
 
 
 def validation_table(result) -> Table:
