@@ -41,6 +41,10 @@ It refuses (:class:`TuneRefused`, one line) when the response cannot be
 identified: no response (the working point is not reached), saturation (the
 opening at ``W_min``, moves clipped by the safety limits), no oscillation, or
 a record too noisy for the fit.
+
+(Over 400 lines: the experiment's agent, its analysis, the rules that turn the fit into
+settings and the validation that refines them are one procedure, documented step by step in
+docs/tuning.md; split, each part would only be read with the others.)
 """
 
 from __future__ import annotations
