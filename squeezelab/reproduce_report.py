@@ -406,7 +406,10 @@ def write_seeds_report(runner: SeedsLike) -> Path:
         n_better = sum(1 for a, b in pairs if a.mean() < b.mean())
         w(f"Π_PI has the lower mean σ in {n_better} of {len(pairs)} seeds.\n")
     else:
-        w("Not every seed has evaluation trials of both policies yet (run the same command to continue).\n")
+        missing = [st.seed for st in studies if not (len(rows[st.seed]["eval_pi"]) and len(rows[st.seed]["eval_teleop"]))]
+        w(f"Seed(s) {', '.join(map(str, missing))} have no scored evaluation trials of both policies (not run yet: "
+          "the same command continues; or none complete: see their reports), so there is no comparison over "
+          "the seeds.\n")
     if runner.plan.budgets:
         w(_budget_section(studies, figs))
     w(f"The rollout analysis below is seed {first.seed}'s; every seed's report (`seed-<s>/report.md`) has its own.\n")

@@ -81,8 +81,10 @@ def test_no_import_cycles_left_between_these_modules() -> None:
 
 def _study(tmp_path: Path) -> SimpleNamespace:
     folders = {s: tmp_path / s for s in reproduce.STAGES}
-    return SimpleNamespace(out=tmp_path, seed=0, plan=SimpleNamespace(quick=True, constant_speed=0.6),
-                           cfg=load_config(None), records={}, folder=lambda stage: folders[stage])
+    plan = SimpleNamespace(quick=True, profile="quick", constant_speed=0.6, budgets=())
+    return SimpleNamespace(out=tmp_path, seed=0, plan=plan, device="cpu", cfg=load_config(None), records={},
+                           folder=lambda stage: folders[stage], stage_seed=lambda k: k,
+                           eval_stage=lambda policy, budget=None: f"eval_{policy}", budget_list=lambda: [150])
 
 
 def test_the_report_scores_with_scoring_and_prints_the_paper_module(tmp_path: Path, monkeypatch) -> None:
@@ -99,7 +101,10 @@ def test_the_report_scores_with_scoring_and_prints_the_paper_module(tmp_path: Pa
     monkeypatch.setitem(paper.DATASETS, "act:pi", PaperFigures("Π_PI", 31, 91.0, 29.0, None))
     assert scoring.PAPER["act:pi"].mean == 91.0
     text = reproduce_report.write_report(study).read_text(encoding="utf-8")
-    rows = {line.split("|")[1].strip(): line for line in text.splitlines() if line.startswith("| ")}
+    rows: dict[str, str] = {}
+    for line in text.splitlines():            # the scores table comes first (later tables reuse the labels)
+        if line.startswith("| "):
+            rows.setdefault(line.split("|")[1].strip(), line)
     # PI: 3 trial files, 2 scored (the incomplete one is left out), σ 10 and 20:
     # mean 15, sd (ddof 1) √50 = 7.07, best 10; beside the paper's 42 trials, 30 ± 7.
     assert rows["PI"].startswith("| PI | 3 (2) | 15 ± 7 | 10 | 42 | 30 ± 7 |"), rows["PI"]

@@ -88,7 +88,7 @@ def test_seeds_and_a_budget_curve(tmp_path):
     assert (out / "figures" / "budget_curve.png").stat().st_size > 1000
 
     # a third budget: the trainings continue to 9 steps; only the new budget's evaluations run
-    more = StudyPlan(**{**TINY_PLAN.__dict__, "budgets": (3, 6, 9)})
+    more = StudyPlan(**{**plan.__dict__, "budgets": (3, 6, 9)})
     again = SeedStudies(cfg, out, more, [0], console, quiet=True)
     todo = [s for s in again.studies[0].stages if not again.studies[0].is_done(s)]
     assert todo == ["train_pi", "train_teleop", "eval_pi-b9", "eval_teleop-b9", "report"]
@@ -114,18 +114,21 @@ def test_profiles_seeds_and_budgets_parse():
     assert PROFILES["paper"].device == "cuda" and "rig.camera.width=480" in PROFILES["paper"].sets
 
 
-def test_reproduce_cli_refuses_in_one_line(tmp_path):
-    from typer.testing import CliRunner
+def test_reproduce_cli_refuses_in_one_line(tmp_path, capsys):
+    from squeezelab.cli import main
 
-    from squeezelab.cli import app
+    def run(*args: str) -> tuple[int, str]:
+        code = main(["reproduce", "--out", str(tmp_path / "s"), *args])
+        cap = capsys.readouterr()
+        return code, " ".join((cap.out + cap.err).split())       # the console wraps long lines
 
-    r = CliRunner().invoke(app, ["reproduce", "--out", str(tmp_path / "s"), "--profile", "nope"])
-    assert r.exit_code == 2 and "--profile 'nope'" in r.output
-    r = CliRunner().invoke(app, ["reproduce", "--out", str(tmp_path / "s"), "--seeds", "1,1"])
-    assert r.exit_code == 2 and "given twice" in r.output
-    r = CliRunner().invoke(app, ["reproduce", "--out", str(tmp_path / "s"), "--budget-curve", "100,300"])
-    assert r.exit_code == 2 and "multiples of agents.act.val_every" in r.output
+    code, out = run("--profile", "nope")
+    assert code == 2 and "--profile 'nope'" in out
+    code, out = run("--seeds", "1,1")
+    assert code == 2 and "given twice" in out
+    code, out = run("--budget-curve", "100,300")
+    assert code == 2 and "multiples of agents.act.val_every (250)" in out
     if not torch.cuda.is_available():
-        r = CliRunner().invoke(app, ["reproduce", "--out", str(tmp_path / "s"), "--profile", "paper"])
-        assert r.exit_code == 2 and "no CUDA GPU" in r.output and "--device cpu" in r.output
+        code, out = run("--profile", "paper")
+        assert code == 2 and "no CUDA GPU" in out and "--device cpu" in out
     assert not (tmp_path / "s" / "study.json").exists()
