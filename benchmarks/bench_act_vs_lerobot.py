@@ -95,31 +95,13 @@ def compute_only_s(model, cfg, data: Path, steps: int = 3) -> float:
     import numpy as np
     import torch
 
-    from squeezelab.agents.act.model import act_loss
-    from squeezelab.agents.act.runtime import autocast, resolve_precision
-    from squeezelab.training.act import _to, clip_gradients, make_optimizer
+    from squeezelab.training.act import _to, time_optimiser_steps
     from squeezelab.training.data import ChunkDataset, scan
 
     trials, _ = scan([data])
     ds = ChunkDataset(trials, cfg.chunk_size, trials[0].image_hw)
-    b = _to(ds.batch(np.arange(min(8, len(ds)))), torch.device("cpu"))
-    opt = make_optimizer(model, cfg)
-    params = [p for p in model.parameters() if p.requires_grad]
-    precision = resolve_precision(cfg.precision, torch.device("cpu"))
-    model.train()
-    times = []
-    for i in range(steps + 1):
-        t0 = time.perf_counter()
-        with autocast(torch.device("cpu"), precision):
-            out = model(b["images"], b["state"], b["actions"], b["is_pad"])
-        loss = act_loss(out, model.normalise_actions(b["actions"]), b["is_pad"], cfg.kl_weight)["loss"]
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        clip_gradients(params, cfg.grad_clip_norm)
-        opt.step()
-        if i:
-            times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+    batch = _to(ds.batch(np.arange(min(8, len(ds)))), torch.device("cpu"))
+    return time_optimiser_steps(model, cfg, batch, torch.device("cpu"), steps)
 
 
 def machine() -> str:

@@ -85,7 +85,6 @@ POLICIES = ("pi", "teleop")
 #: 54 ms a step) 1.5 h is 100,000 steps, which is also LeRobot's default ACT training length.  The
 #: range for 10-35 % is 60,000-200,000 steps; this is an estimate, not a measurement.
 PAPER_TRAIN_STEPS = 100_000
-PAPER_STEP_GFLOP = 445.0
 
 
 @dataclass(frozen=True)
@@ -228,11 +227,7 @@ class Study:
         the budget -- not on the other budgets the training keeps, so adding a budget to the
         curve redoes (continues) the trainings but no evaluation already made."""
         p = self.plan
-        budget = None
-        if stage.startswith("eval_") and "-b" in stage:
-            stage_kind, budget = stage.split("-b")[0], int(stage.split("-b")[1])
-        else:
-            stage_kind = stage
+        stage_kind, budget = _split_budget(stage)
         evals = [s for s in self.stages if s.startswith("eval_")]
         sizes: tuple[Any, ...] = {
             "manual": (p.manual_people,), "pi": (p.pi_trials, p.pi_bottles),
@@ -326,9 +321,10 @@ class Study:
         return self.out / "report.md"
 
     def _stage_function(self, stage: str) -> Callable[[Callable[[float], None]], dict[str, Any]]:
-        if stage.startswith("eval_") and "-b" in stage:
-            policy, budget = stage[len("eval_"):].split("-b")
-            return lambda tick: self._eval(stage, policy, int(budget), tick)
+        kind, budget = _split_budget(stage)
+        if budget is not None:
+            policy = kind[len("eval_"):]
+            return lambda tick: self._eval(stage, policy, budget, tick)
         return getattr(self, f"stage_{stage}")
 
     # ------------------------------------------------------------------ collection stages
@@ -454,6 +450,15 @@ class Study:
         return {"report": str(path)}
 
 
+def _split_budget(stage: str) -> tuple[str, int | None]:
+    """``"eval_pi-b1000"`` -> ``("eval_pi", 1000)`` (a budget-curve evaluation, named by
+    :meth:`Study.eval_stage`); any other stage -> ``(stage, None)``."""
+    if stage.startswith("eval_") and "-b" in stage:
+        kind, budget = stage.split("-b")
+        return kind, int(budget)
+    return stage, None
+
+
 def _checked(outcome: Any) -> list[Any]:
     """A stage's trials -- or the end of the study when the run was stopped or lost anything:
     a stage is recorded as done only when every trial of it was written."""
@@ -512,9 +517,9 @@ def probe_step_s(cfg: Config, device: str, steps: int = 3) -> float:
     """Seconds per training step of the config's ACT at its camera size on ``device``: a few steps on
     random data after one warm-up (for the duration a profile prints before it starts)."""
     from squeezelab.agents.act._torch import torch
-    from squeezelab.agents.act.model import ACT, ModelSpec, act_loss
-    from squeezelab.agents.act.runtime import autocast, resolve_device, resolve_precision
-    from squeezelab.training.act import make_optimizer
+    from squeezelab.agents.act.model import ACT, ModelSpec
+    from squeezelab.agents.act.runtime import resolve_device
+    from squeezelab.training.act import time_optimiser_steps
 
     a = cfg.agents.act
     dev = resolve_device(device)
@@ -522,27 +527,11 @@ def probe_step_s(cfg: Config, device: str, steps: int = 3) -> float:
     spec = ModelSpec.from_config(a, state_dim=13, action_dim=2, image_size=hw)  # type: ignore[arg-type]
     model = ACT(spec).to(dev)
     model.backbone.to(memory_format=torch.channels_last)
-    opt = make_optimizer(model, a)
-    precision = resolve_precision(a.precision, dev)
     b = a.batch_size
-    images = torch.randint(0, 255, (b, *hw, 3), dtype=torch.uint8, device=dev)
-    state = torch.randn(b, 13, device=dev)
-    actions = torch.randn(b, a.chunk_size, 2, device=dev)
-    pad = torch.zeros(b, a.chunk_size, dtype=torch.bool, device=dev)
-    times = []
-    for i in range(steps + 1):
-        t0 = time.perf_counter()
-        with autocast(dev, precision):
-            out = model(images, state, actions, pad)
-        loss = act_loss(out, actions, pad, a.kl_weight)["loss"]
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if dev.type == "cuda":
-            torch.cuda.synchronize()
-        if i:
-            times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+    batch = {"images": torch.randint(0, 255, (b, *hw, 3), dtype=torch.uint8, device=dev),
+             "state": torch.randn(b, 13, device=dev), "actions": torch.randn(b, a.chunk_size, 2, device=dev),
+             "is_pad": torch.zeros(b, a.chunk_size, dtype=torch.bool, device=dev)}
+    return time_optimiser_steps(model, a, batch, dev, steps)
 
 
 def duration_estimate(study: Study, step_s: float, eval_step_s: float = 0.02) -> float:

@@ -176,10 +176,12 @@ def write_report(study: StudyLike) -> Path:
       f"{study.stage_seed(3)} (the same bottles for both policies and every budget), constant speed "
       f"{study.stage_seed(5)}; ACT training seed {study.seed}. Software {__version__}. Run again with the same "
       "command to keep finished stages.\n")
-    w("<details><summary>effective config</summary>\n\n```toml")
-    w(study.cfg.to_toml().rstrip())
-    w("```\n</details>\n")
-    path = out / "report.md"
+    return _write(lines, study.cfg, out / "report.md")
+
+
+def _write(lines: list[str], cfg: Config, path: Path) -> Path:
+    """A report's last part, the effective config (folded), and the file itself."""
+    lines += ["<details><summary>effective config</summary>\n\n```toml", cfg.to_toml().rstrip(), "```\n</details>\n"]
     path.write_text("\n".join(lines), encoding="utf-8")
     return path
 
@@ -254,11 +256,6 @@ def _folder_scores(folder: Path) -> np.ndarray:
     return np.array([t.sigma_pa for t in report.trials])
 
 
-def _p_cell(pairs: list[tuple[np.ndarray, np.ndarray]]) -> str:
-    est, lo, hi = seeds_auc(pairs)
-    return "—" if not math.isfinite(est) else f"{est:.0%} [{lo:.0%}, {hi:.0%}]"
-
-
 def _budget_section(studies: list[Any], figs: Path) -> str:
     """σ of each policy and P[Π_PI better] against the training budget, over the studies (seeds)."""
     budgets = studies[0].budget_list()
@@ -286,11 +283,11 @@ def _budget_section(studies: list[Any], figs: Path) -> str:
                       else (pooled.std(ddof=1) if len(pooled) > 1 else 0.0))
             cells.append(f"{pooled.mean():.0f} ± {spread:.0f} (n {len(pooled)})")
             means.append((float(pooled.mean()), float(spread)))
-        pairs = [p for p in per if len(p[0]) and len(p[1])]
-        est = seeds_auc(pairs)[0] if pairs and len(pairs) == len(per) else math.nan
+        complete = all(len(a) and len(b_) for a, b_ in per)      # every seed evaluated both policies
+        est, lo, hi = seeds_auc(per) if complete else (math.nan, math.nan, math.nan)
+        p_cell = "—" if not math.isfinite(est) else f"{est:.0%} [{lo:.0%}, {hi:.0%}]"
         batch = studies[0].cfg.agents.act.batch_size
-        lines.append(f"| {b:,} | {b * batch:,} | {cells[0]} | {cells[1]} | "
-                     f"{_p_cell(pairs) if len(pairs) == len(per) else '—'} |")
+        lines.append(f"| {b:,} | {b * batch:,} | {cells[0]} | {cells[1]} | {p_cell} |")
         curve.append((b, *means[0], *means[1], est))
     lines.append("")
     made = _budget_figure(curve, figs / "budget_curve.png")
@@ -425,9 +422,4 @@ def write_seeds_report(runner: SeedsLike) -> Path:
     w("## Reproducibility\n")
     w("Stage seeds of study seed s: manual 10s, PI 10s+1, teleop 10s+2, evaluations 10s+3, constant speed 10s+5; "
       f"ACT training seed s. Software {__version__}. Run again with the same command to keep finished stages.\n")
-    w("<details><summary>effective config</summary>\n\n```toml")
-    w(runner.cfg.to_toml().rstrip())
-    w("```\n</details>\n")
-    path = out / "report.md"
-    path.write_text("\n".join(lines), encoding="utf-8")
-    return path
+    return _write(lines, runner.cfg, out / "report.md")

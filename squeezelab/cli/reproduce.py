@@ -68,7 +68,9 @@ def reproduce(
         console.print(f"[red]error:[/] {e}" + (f" (the {profile} profile trains on a GPU; --device cpu runs it here, "
                                                 "slowly)" if device is None else ""))
         raise typer.Exit(2)
-    off_grid = [b for b in (plan.budgets or ()) if b % cfg.agents.act.val_every]
+    from squeezelab.training.act import off_grid_budgets
+
+    off_grid = off_grid_budgets(plan.budgets, cfg.agents.act.val_every)
     if off_grid:
         console.print(f"[red]error:[/] --budget-curve {off_grid}: budgets must be multiples of agents.act.val_every "
                       f"({cfg.agents.act.val_every}), so each budget's best checkpoint is what a run of that length "

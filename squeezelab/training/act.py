@@ -36,7 +36,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Any, Iterator
+from typing import Callable, Any, Iterable, Iterator
 
 import numpy as np
 from rich.console import Console
@@ -229,6 +229,49 @@ def clip_gradients(params: list[nn.Parameter], max_norm: float) -> torch.Tensor:
     if float(total) + 1e-6 > max_norm:
         nn.utils.clip_grads_with_norm_(params, max_norm, total)
     return total
+
+
+def optimiser_step(net: nn.Module, model: ACT, batch: dict[str, torch.Tensor], optimizer: torch.optim.Optimizer,
+                   params: list[nn.Parameter], cfg: ACTConfig, device: torch.device,
+                   precision: str) -> dict[str, torch.Tensor]:
+    """One training step on ``batch``: forward (``net``: the model or its DDP wrapper) under the
+    precision's autocast, the masked L1 + KL loss, backward, clipping, AdamW.  Returns the losses."""
+    with autocast(device, precision):
+        out = net(batch["images"], batch["state"], batch["actions"], batch["is_pad"])
+    losses = act_loss(out, model.normalise_actions(batch["actions"]), batch["is_pad"], cfg.kl_weight)
+    optimizer.zero_grad(set_to_none=True)
+    losses["loss"].backward()
+    if cfg.grad_clip_norm > 0:
+        clip_gradients(params, cfg.grad_clip_norm)
+    optimizer.step()
+    return losses
+
+
+def time_optimiser_steps(model: ACT, cfg: ACTConfig, batch: dict[str, torch.Tensor], device: torch.device,
+                         steps: int = 3) -> float:
+    """Median seconds of :func:`optimiser_step` on one batch held in memory (after one warm-up
+    step; a fresh optimiser, so ``model``'s weights change): the model's own arithmetic, no loader."""
+    optimizer = make_optimizer(model, cfg)
+    params = [p for p in model.parameters() if p.requires_grad]
+    precision = resolve_precision(cfg.precision, device)
+    model.train()
+    times = []
+    for i in range(steps + 1):
+        t0 = time.perf_counter()
+        optimiser_step(model, model, batch, optimizer, params, cfg, device, precision)
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        if i:
+            times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def off_grid_budgets(budgets: Iterable[int], val_every: int, total: int | None = None) -> list[int]:
+    """The budgets whose best checkpoint would not be a shorter run's: a k-step run validates at
+    the multiples of ``val_every`` and at k, so a budget (other than the run's own end, ``total``)
+    must be on that grid for the validations a longer run makes on the way to be exactly the
+    k-step run's."""
+    return sorted(k for k in budgets if k % val_every and k != total)
 
 
 @torch.no_grad()
@@ -435,9 +478,7 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
     bad = sorted(k for k in snapshots if k < 1 or k > total_steps)
     if bad:
         raise TrainError(f"budget(s) {bad} outside 1..{total_steps} steps")
-    # A k-step run validates at the multiples of val_every and at k; a budget on that grid sees
-    # exactly those validations on the way, so its best checkpoint is the k-step run's.
-    off_grid = sorted(k for k in snapshots if k % cfg.val_every and k != total_steps)
+    off_grid = off_grid_budgets(snapshots, cfg.val_every, total_steps)
     if off_grid:
         raise TrainError(f"budget(s) {off_grid} are not multiples of val_every ({cfg.val_every})")
     missed = sorted(k for k in snapshots if k < step and not (snapshot_dir(out, k) / BEST).is_file())
@@ -480,15 +521,7 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
                 if dist.any_true(stop.requested):
                     interrupted = True
                     break
-                b = loader.next()
-                with autocast(device, precision):
-                    out_ = net(b["images"], b["state"], b["actions"], b["is_pad"])
-                losses = act_loss(out_, model.normalise_actions(b["actions"]), b["is_pad"], cfg.kl_weight)
-                optimizer.zero_grad(set_to_none=True)
-                losses["loss"].backward()
-                if cfg.grad_clip_norm > 0:
-                    clip_gradients(params, cfg.grad_clip_norm)
-                optimizer.step()
+                losses = optimiser_step(net, model, loader.next(), optimizer, params, cfg, device, precision)
                 step += 1
                 loss_value = float(losses["loss"].detach())
                 if not math.isfinite(loss_value):
