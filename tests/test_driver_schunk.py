@@ -126,9 +126,10 @@ async def test_command_returns_without_bus_traffic_and_the_latest_target_wins() 
 
 async def test_keep_alive_polls_keep_the_module_from_dropping_communication() -> None:
     async with rig({"comm_timeout_s": 0.5}) as (fake, g, _):
-        assert await until(lambda: fake.pos_reads >= 25)
+        # the fake counts a read when it answers; the driver publishes it only after parsing
+        # the reply, so wait on the driver's side too instead of racing the last answer
+        assert await until(lambda: fake.pos_reads >= 25 and g.width.count >= 25)
         assert fake.comm_losses == 0 and fake.err_code == 0
-        assert g.width.count >= 25
     # and the fake's watchdog does fire once the polling stops
     fake2 = await FakeBKS(comm_timeout_s=0.2).start()
     try:
