@@ -44,7 +44,7 @@ __all__ = [
     "ACTConfig", "AgentsConfig", "BottleConfig", "Config", "ConfigError", "ConstantConfig", "DeviceModelsConfig",
     "EpisodesConfig", "HandModelConfig", "LiquidConfig", "ManualConfig", "OperatorModelConfig", "PIConfig",
     "ProtocolConfig", "RigConfig", "SafetyConfig", "SimConfig", "Strict", "TeleopConfig", "bottle_presets",
-    "config_from_json", "default_rig_path", "load_config", "shipped_rig",
+    "config_from_json", "default_rig_path", "load_config", "preset_label", "shipped_rig", "with_bottle_preset",
 ]
 
 #: A loose grasp this much wider than the bottle no longer touches it (the simulator's
@@ -440,6 +440,24 @@ def bottle_preset(preset: str, relative_to: Path | None = None) -> dict[str, Any
                           f"(known: {', '.join(known)}; or a path to a .toml file)")
     res = resources.files("squeezelab.data") / "bottles" / f"{preset}.toml"
     return tomllib.loads(res.read_text(encoding="utf-8"))
+
+
+def preset_label(preset: str) -> str:
+    """A preset's short name: the shipped name, or a preset file's stem (for folders and tables)."""
+    return Path(preset).stem if _is_path(preset) else preset
+
+
+def with_bottle_preset(cfg: "Config", preset: str) -> "Config":
+    """``cfg`` with its whole ``[sim.bottle]`` replaced by a preset (a shipped name or a path to a
+    TOML file); everything else is kept.  Raises :class:`ConfigError` for an unknown or bad preset."""
+    data = cfg.model_dump()
+    data["sim"]["bottle"] = {"preset": preset, **bottle_preset(preset)}
+    try:
+        out = Config.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(_format_error(e, f"bottle preset {preset!r}")) from None
+    out._source = cfg.source
+    return out
 
 
 def _expand_preset(bottle: Any, relative_to: Path | None, source: str) -> Any:

@@ -15,6 +15,17 @@ training stage continues from its ``last.pt``):
 8. ``eval_teleop``  -- the teleop policy, 32 trials from 4 bottles (same seed: same bottles)
 9. ``report``       -- scores, figures and ``DIR/report.md``
 
+Optional stages (the paper's future work), before the report:
+
+- ``gen_<preset>``         -- out-of-distribution bottles (``StudyPlan.presets``): on each bottle preset,
+  the PI teacher tuned for it (``squeezelab tune``) and both policies, unchanged
+  (:func:`squeezelab.tune.generalisation`);
+- ``train_pi-no-<input>`` / ``eval_pi-no-<input>`` -- input ablation (``StudyPlan.ablate``): Π_PI
+  trained again with the image, the tactile forces or the opening left out
+  (``agents.act.drop_inputs``), for ``StudyPlan.ablation_steps`` (a budget the study evaluates
+  Π_PI at, so the full-input policy at the same budget is the reference), and evaluated on the
+  same bottles as Π_PI.
+
 With a budget curve (``StudyPlan.budgets``) each training runs to the largest budget and keeps
 the checkpoint of every budget on the way (:attr:`squeezelab.training.act.TrainOptions.snapshots`:
 ACT's optimiser has no schedule, so the first k steps of a longer run are a k-step run), and
@@ -36,6 +47,7 @@ import asyncio
 import hashlib
 import json
 import math
+import re
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
@@ -68,11 +80,23 @@ class StudyPlan:
     #: training budgets (steps) of the budget curve; () for none.  The main budget is train_steps.
     budgets: tuple[int, ...] = ()
     profile: str = "cpu"
+    #: bottle presets (names or .toml paths) of the generalisation stages; () for none
+    presets: tuple[str, ...] = ()
+    #: trials per preset and agent (None: one bottle, until the refill check finds it empty)
+    preset_trials: int | None = None
+    #: inputs left out of Π_PI, one training each ("image", "tactile", "opening"); () for none
+    ablate: tuple[str, ...] = ()
+    #: the ablation trainings' steps (None: the main budget); a budget Π_PI is evaluated at
+    ablation_steps: int | None = None
 
     @classmethod
     def quick_plan(cls) -> "StudyPlan":
         return cls(manual_people=2, pi_trials=8, pi_bottles=1, teleop_trials=8, teleop_bottles=1,
-                   eval_trials=3, eval_bottles=1, train_steps=150, quick=True, profile="quick")
+                   eval_trials=3, eval_bottles=1, train_steps=150, quick=True, profile="quick", preset_trials=3)
+
+
+#: What an ablation can leave out (``agents.act.drop_inputs``).
+ABLATABLE = ("image", "tactile", "opening")
 
 
 STAGES = ("manual", "pi", "teleop", "constant", "train_pi", "train_teleop", "eval_pi", "eval_teleop", "report")
@@ -141,6 +165,45 @@ def parse_budgets(text: str, profile: Profile) -> tuple[int, ...]:
     return tuple(values)
 
 
+def parse_presets(text: str) -> tuple[str, ...]:
+    """``"all"`` -> every shipped bottle preset; ``"ketchup-500,honey-bear"`` (or .toml paths) -> those.
+    Each is checked to load; raises ValueError with one line otherwise."""
+    from squeezelab.config import ConfigError, bottle_preset, bottle_presets, preset_label
+
+    names = bottle_presets() if text.strip() == "all" else [p.strip() for p in text.split(",") if p.strip()]
+    if not names:
+        raise ValueError(f"--generalise {text!r}: bottle presets, e.g. ketchup-500,honey-bear (or all)")
+    labels = [preset_label(n) for n in names]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"--generalise {text!r}: two presets share the name {_first_repeat(labels)!r}")
+    for n in names:
+        try:
+            bottle_preset(n)
+        except ConfigError as e:
+            raise ValueError(f"--generalise: {e}") from None
+    return tuple(names)
+
+
+def parse_ablation(text: str) -> tuple[str, ...]:
+    """``"all"`` -> image, tactile, opening; ``"image,tactile"`` -> those (one training each)."""
+    names = list(ABLATABLE) if text.strip() == "all" else [p.strip() for p in text.split(",") if p.strip()]
+    bad = [n for n in names if n not in ABLATABLE]
+    if not names or bad:
+        raise ValueError(f"--ablate {text!r}: inputs to leave out, any of {', '.join(ABLATABLE)} (or all)")
+    if len(set(names)) != len(names):
+        raise ValueError(f"--ablate {text!r}: an input is given twice")
+    return tuple(names)
+
+
+def _first_repeat(items: list[str]) -> str:
+    seen: set[str] = set()
+    for x in items:
+        if x in seen:
+            return x
+        seen.add(x)
+    return ""
+
+
 class StudyError(ValueError):
     """A study folder that cannot be continued (unreadable study.json); one line."""
 
@@ -191,9 +254,41 @@ class Study:
         return [b for b in sorted(set(self.plan.budgets)) if b != self.main_steps]
 
     @property
+    def ablation_budget(self) -> int:
+        """Steps of each ablation training: ``plan.ablation_steps`` or the main budget."""
+        return self.plan.ablation_steps or self.main_steps
+
+    def plan_problem(self) -> str | None:
+        """Why this plan cannot run (one line), or None."""
+        from squeezelab.config import ConfigError, with_bottle_preset
+
+        for preset in self.plan.presets:
+            try:
+                with_bottle_preset(self.cfg, preset)
+            except ConfigError as e:
+                return f"--generalise: {e}"
+        if self.plan.ablate and self.ablation_budget not in self.budget_list():
+            return (f"--ablation-steps {self.ablation_budget}: the ablations are compared with Π_PI at the same "
+                    f"budget, and Π_PI is evaluated at {', '.join(map(str, self.budget_list()))} steps (add it to "
+                    "--budget-curve)")
+        return None
+
+    def preset_stage(self, preset: str) -> str:
+        from squeezelab.config import preset_label
+
+        return f"gen_{preset_label(preset)}"
+
+    @staticmethod
+    def ablation_stage(kind: str, dropped: str) -> str:
+        """``train`` or ``eval`` stage of the ablation that leaves ``dropped`` out."""
+        return f"{kind}_pi-no-{dropped}"
+
+    @property
     def stages(self) -> list[str]:
         extra = [f"eval_{pol}-b{b}" for b in self.extra_budgets for pol in POLICIES]
-        return [*STAGES[:-1], *extra, STAGES[-1]]
+        gen = [self.preset_stage(p) for p in self.plan.presets]
+        abl = [self.ablation_stage(k, d) for d in self.plan.ablate for k in ("train", "eval")]
+        return [*STAGES[:-1], *extra, *gen, *abl, STAGES[-1]]
 
     def checkpoint(self, policy: str, budget: int | None = None) -> Path:
         """The checkpoint folder an evaluation of ``policy`` at ``budget`` steps loads."""
@@ -227,8 +322,10 @@ class Study:
         the budget -- not on the other budgets the training keeps, so adding a budget to the
         curve redoes (continues) the trainings but no evaluation already made."""
         p = self.plan
-        stage_kind, budget = _split_budget(stage)
         evals = [s for s in self.stages if s.startswith("eval_")]
+        if stage.startswith("gen_") or _dropped(stage):
+            return self._extra_params(stage)
+        stage_kind, budget = _split_budget(stage)
         sizes: tuple[Any, ...] = {
             "manual": (p.manual_people,), "pi": (p.pi_trials, p.pi_bottles),
             "teleop": (p.teleop_trials, p.teleop_bottles), "constant": (p.constant_speed,),
@@ -247,6 +344,28 @@ class Study:
                          sort_keys=True)
         return hashlib.sha256(key.encode()).hexdigest()[:16]
 
+    def _extra_params(self, stage: str) -> str:
+        """The parameters of a generalisation or ablation stage (see :meth:`params`)."""
+        p = self.plan
+        dropped = _dropped(stage)
+        if stage.startswith("gen_"):
+            preset = next(x for x in p.presets if self.preset_stage(x) == stage)
+            sizes: tuple[Any, ...] = (preset, p.preset_trials, self._checkpoint_key("pi", self.main_steps),
+                                      self._checkpoint_key("teleop", self.main_steps))
+            upstream: list[str] = []
+        elif stage.startswith("train_"):
+            sizes, upstream = (self.ablation_budget, dropped), ["pi"]
+        else:
+            sizes, upstream = (p.eval_trials, p.eval_bottles, self._ablation_key(str(dropped))), []
+        key = json.dumps({"stage": stage, "sizes": sizes, "seed": self.seed, "config": self.cfg.to_json(),
+                          "upstream": [self.params(u) for u in upstream]}, sort_keys=True)
+        return hashlib.sha256(key.encode()).hexdigest()[:16]
+
+    def _ablation_key(self, dropped: str) -> str:
+        key = json.dumps({"data": self.params("pi"), "config": self.cfg.to_json(), "seed": self.seed,
+                          "budget": self.ablation_budget, "drop": dropped}, sort_keys=True)
+        return hashlib.sha256(key.encode()).hexdigest()[:16]
+
     def _checkpoint_key(self, policy: str, budget: int) -> str:
         """What a checkpoint is made of: its data stage, the config, the seed and its budget."""
         key = json.dumps({"data": self.params(policy), "config": self.cfg.to_json(), "seed": self.seed,
@@ -262,7 +381,9 @@ class Study:
         self._save()
 
     def folder(self, stage: str) -> Path:
-        return self.out / {"train_pi": "ckpt_pi", "train_teleop": "ckpt_teleop"}.get(stage, stage)
+        if stage.startswith("train_"):
+            return self.out / ("ckpt_" + stage[len("train_"):])      # ckpt_pi, ckpt_teleop, ckpt_pi-no-image
+        return self.out / stage
 
     def eval_stage(self, policy: str, budget: int | None = None) -> str:
         """The stage that evaluates ``policy`` at ``budget`` steps (None or the main budget: eval_<policy>)."""
@@ -283,6 +404,10 @@ class Study:
         per_eval_trial = 25.0 if not p.quick else 15.0   # ~300 forward passes
         if stage.startswith("eval_"):
             return p.eval_trials * per_eval_trial
+        if stage.startswith("gen_"):                     # the tune, then three agents on a bottle
+            return 40 + 3 * (p.preset_trials or 8) * per_eval_trial
+        if _dropped(stage):
+            return self.ablation_budget * per_step
         return {
             "manual": 3 * p.manual_people, "pi": 0.6 * p.pi_trials, "teleop": 0.6 * p.teleop_trials,
             "constant": 2, "train_pi": steps * per_step, "train_teleop": steps * per_step,
@@ -321,6 +446,15 @@ class Study:
         return self.out / "report.md"
 
     def _stage_function(self, stage: str) -> Callable[[Callable[[float], None]], dict[str, Any]]:
+        dropped = _dropped(stage)
+        if dropped and stage.startswith("train_"):
+            return lambda tick: self._train(stage, "pi", tick, steps=self.ablation_budget, drop=dropped)
+        if dropped:
+            return lambda tick: self._eval(stage, "pi", self.ablation_budget, tick,
+                                           checkpoint=self.folder(self.ablation_stage("train", dropped)))
+        if stage.startswith("gen_"):
+            preset = next(x for x in self.plan.presets if self.preset_stage(x) == stage)
+            return lambda tick: self._generalise(stage, preset, tick)
         kind, budget = _split_budget(stage)
         if budget is not None:
             policy = kind[len("eval_"):]
@@ -382,16 +516,21 @@ class Study:
                              speed=self.plan.constant_speed)
 
     # ------------------------------------------------------------------ learning stages
-    def _train(self, stage: str, data: str, tick: Callable[[float], None]) -> dict[str, Any]:
+    def _train(self, stage: str, data: str, tick: Callable[[float], None], steps: int | None = None,
+               drop: str | None = None) -> dict[str, Any]:
+        """Train ACT on a data stage's trials: the main trainings (to the largest budget, keeping
+        every budget's checkpoint), or an ablation (``drop``: one input left out, ``steps`` steps)."""
         from squeezelab.training.act import TrainOptions, train
 
         out = self.folder(stage)
         act_cfg = self.cfg.agents.act.model_copy(deep=True)
-        steps = self.train_total
+        steps = steps or self.train_total
         act_cfg.steps = steps
         act_cfg.seed = self.seed
+        if drop is not None:
+            act_cfg.drop_inputs = (drop,)
         resume = (out / "last.pt").exists()
-        snapshots = tuple(self.budget_list()) if self.plan.budgets else ()
+        snapshots = tuple(self.budget_list()) if self.plan.budgets and drop is None else ()
         opts = TrainOptions(datasets=[self.folder(data)], out=out, cfg=act_cfg, resume=resume, steps=steps,
                             quiet=True, console=self.console, progress=lambda step, total: tick(step / total),
                             device=self.device, snapshots=snapshots)
@@ -407,7 +546,8 @@ class Study:
     def stage_train_teleop(self, tick: Callable[[float], None]) -> dict[str, Any]:
         return self._train("train_teleop", "teleop", tick)
 
-    def _eval(self, stage: str, policy: str, budget: int | None, tick: Callable[[float], None]) -> dict[str, Any]:
+    def _eval(self, stage: str, policy: str, budget: int | None, tick: Callable[[float], None],
+              checkpoint: Path | None = None) -> dict[str, Any]:
         from squeezelab.agents.act.policy import ACTAgent, agent_options
         from squeezelab.session import run_collection
 
@@ -415,7 +555,7 @@ class Study:
         cfg = self.cfg.model_copy(deep=True)
         cfg.seed = self.stage_seed(3)                 # the same bottles for both policies and every budget
         a = cfg.agents.act
-        agent = ACTAgent.from_checkpoint(self.checkpoint(policy, budget), **agent_options(a),
+        agent = ACTAgent.from_checkpoint(checkpoint or self.checkpoint(policy, budget), **agent_options(a),
                                          device=self.device)
         agent.check_rig(cfg)
         attrs = agent.episode_attrs()
@@ -442,6 +582,27 @@ class Study:
     def stage_eval_teleop(self, tick: Callable[[float], None]) -> dict[str, Any]:
         return self._eval("eval_teleop", "teleop", None, tick)
 
+    def _generalise(self, stage: str, preset: str, tick: Callable[[float], None]) -> dict[str, Any]:
+        """One out-of-distribution bottle: the PI teacher tuned on it, then Π_PI and Π_Teleop (the
+        main checkpoints, unchanged) on the rig as tuned (grasp width, P_init); rows in ``rows.json``."""
+        from squeezelab.config import with_bottle_preset
+        from squeezelab.tune import generalisation
+
+        out = self._fresh(stage)
+        cfg = self.cfg.model_copy(deep=True)
+        cfg.seed = self.stage_seed(6)                 # the same draws on every preset
+        ckpts = {"PI": self.checkpoint("pi"), "Teleop": self.checkpoint("teleop")}
+        tick(0.05)
+        rows = generalisation(cfg, [preset], ckpts, tuned=True, trials=self.plan.preset_trials, out=out,
+                              device=self.device, console=self.console,
+                              configure=lambda name: with_bottle_preset(cfg, name))
+        not_run = [r for r in rows if "not run" in str(r.get("note", ""))]
+        if not_run:
+            raise StudyError(f"{stage}: {not_run[0]['agent']} {not_run[0]['note']}")
+        (out / "rows.json").write_text(json.dumps(rows, indent=1), encoding="utf-8")
+        return {r["agent"].replace(" ", "_"): f"{r['sigma_mean']:.0f}±{r['sigma_sd']:.0f} Pa "
+                f"{r['on_scale']}/{r['trials']} scale" for r in rows if isinstance(r.get("sigma_mean"), float)}
+
     # ------------------------------------------------------------------ report
     def stage_report(self, tick: Callable[[float], None]) -> dict[str, Any]:
         from squeezelab.reproduce_report import write_report
@@ -453,10 +614,16 @@ class Study:
 def _split_budget(stage: str) -> tuple[str, int | None]:
     """``"eval_pi-b1000"`` -> ``("eval_pi", 1000)`` (a budget-curve evaluation, named by
     :meth:`Study.eval_stage`); any other stage -> ``(stage, None)``."""
-    if stage.startswith("eval_") and "-b" in stage:
-        kind, budget = stage.split("-b")
-        return kind, int(budget)
+    m = re.fullmatch(r"(eval_[a-z]+)-b(\d+)", stage)
+    if m:
+        return m.group(1), int(m.group(2))
     return stage, None
+
+
+def _dropped(stage: str) -> str | None:
+    """The input an ablation stage leaves out (``train_pi-no-image`` -> ``"image"``), else None."""
+    m = re.fullmatch(r"(?:train|eval)_pi-no-([a-z]+)", stage)
+    return m.group(1) if m else None
 
 
 def _checked(outcome: Any) -> list[Any]:
@@ -542,7 +709,7 @@ def duration_estimate(study: Study, step_s: float, eval_step_s: float = 0.02) ->
         if study.is_done(stage):
             continue
         if stage.startswith("train_"):
-            total += study.train_total * step_s
+            total += (study.ablation_budget if _dropped(stage) else study.train_total) * step_s
         elif stage.startswith("eval_"):
             total += study.plan.eval_trials * 300 * (eval_step_s + 0.003)
         else:

@@ -8,6 +8,7 @@ it takes any object with the few attributes of :class:`StudyLike`.
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 from typing import Any, Mapping, Protocol
@@ -39,6 +40,13 @@ class StudyLike(Protocol):
     def eval_stage(self, policy: str, budget: int | None = None) -> str: ...
 
     def budget_list(self) -> list[int]: ...
+
+    def preset_stage(self, preset: str) -> str: ...
+
+    def ablation_stage(self, kind: str, dropped: str) -> str: ...
+
+    @property
+    def ablation_budget(self) -> int: ...
 
 
 class SeedsLike(Protocol):
@@ -153,6 +161,10 @@ def write_report(study: StudyLike) -> Path:
         w(_budget_section([study], figs))
 
     w(_rollout_section(study, figs))
+    if study.plan.presets:
+        w(_generalisation_section([study]))
+    if study.plan.ablate:
+        w(_ablation_section([study]))
 
     # Figures
     w("## Figures\n")
@@ -409,6 +421,10 @@ def write_seeds_report(runner: SeedsLike) -> Path:
           "the seeds.\n")
     if runner.plan.budgets:
         w(_budget_section(studies, figs))
+    if runner.plan.presets:
+        w(_generalisation_section(studies))
+    if runner.plan.ablate:
+        w(_ablation_section(studies))
     w(f"The rollout analysis below is seed {first.seed}'s; every seed's report (`seed-<s>/report.md`) has its own.\n")
     w(_rollout_section(first, figs))
     w("## Stages\n")
@@ -423,3 +439,127 @@ def write_seeds_report(runner: SeedsLike) -> Path:
     w("Stage seeds of study seed s: manual 10s, PI 10s+1, teleop 10s+2, evaluations 10s+3, constant speed 10s+5; "
       f"ACT training seed s. Software {__version__}. Run again with the same command to keep finished stages.\n")
     return _write(lines, runner.cfg, out / "report.md")
+
+
+# ---------------------------------------------------------------------------
+# Out-of-distribution bottles and input ablation (the paper's future work)
+# ---------------------------------------------------------------------------
+
+
+def _pooled_cell(arrays: list[np.ndarray]) -> str:
+    """σ over every seed's trials: mean ± sd between trials (n)."""
+    arrays = [a for a in arrays if len(a)]
+    if not arrays:
+        return "—"
+    pooled = np.concatenate(arrays)
+    return f"{_pm(pooled)} (n {len(pooled)})"
+
+
+def _p_cell(pairs: list[tuple[np.ndarray, np.ndarray]], n_studies: int) -> str:
+    """P[A better than B] over the seeds (:func:`seeds_auc`), or — when a seed lacks trials."""
+    if len(pairs) != n_studies or not all(len(a) and len(b) for a, b in pairs):
+        return "—"
+    est, lo, hi = seeds_auc(pairs)
+    return f"{est:.0%} [{lo:.0%}, {hi:.0%}]"
+
+
+def _gen_rows(study: Any, preset: str) -> dict[str, dict[str, Any]]:
+    """One study's rows of one preset (``rows.json`` of its ``gen_`` stage), by agent; {} when not run."""
+    path = study.folder(study.preset_stage(preset)) / "rows.json"
+    rec = study.records.get(study.preset_stage(preset))
+    if not path.exists() or rec is None or not rec.done:
+        return {}
+    return {r["agent"]: r for r in json.loads(path.read_text(encoding="utf-8"))}
+
+
+def _generalisation_section(studies: list[Any]) -> str:
+    """σ of the tuned PI teacher, Π_PI and Π_Teleop on each bottle preset, over the studies (seeds)."""
+    from squeezelab.config import preset_label
+
+    first = studies[0]
+    trained_on = first.cfg.sim.bottle.preset or "the configured bottle"
+    n_tr = first.plan.preset_trials
+    lines = ["## Out-of-distribution bottles\n",
+             f"The policies were trained on demonstrations from `{trained_on}` only. On each preset below the PI "
+             "teacher was tuned first (`squeezelab tune`: identification, SIMC gains, setpoint offset for the "
+             "target flow, grasp width), and its validation trials are its row; then Π_PI and Π_Teleop ran "
+             "unchanged on the rig as tuned for that bottle (grasp width and P_init range; the policies never see "
+             "the pressure). "
+             + (f"{n_tr} trials per preset and agent" if n_tr else "One bottle per preset and agent, until the "
+                "refill check finds it empty")
+             + f", the same draws on every preset (seed 10s+6); {len(studies)} seed(s), trials pooled. σ in Pa, "
+             "mean ± sd between trials; flow is the median of the trials' scale flow (g/s); P as in the "
+             "comparison above.\n",
+             "| bottle | PI teacher, tuned | Π_PI | Π_Teleop | on the scale (PI / Π_PI / Π_Teleop) | "
+             "flow g/s (PI / Π_PI / Π_Teleop) | P[Π_PI better] [95 %] |",
+             "|---|---|---|---|---|---|---|"]
+    agents = ("PI", "Π PI", "Π Teleop")
+    notes: list[str] = []
+    if trained_on not in [preset_label(p) for p in first.plan.presets]:
+        # the reference: the study's own demonstrations and evaluations on the training bottle
+        sc = {k: [_folder_scores(st.folder(k)) for st in studies] for k in ("pi", "eval_pi", "eval_teleop")}
+        pairs0 = [(a, b) for a, b in zip(sc["eval_pi"], sc["eval_teleop"])]
+        lines.append(f"| {trained_on} (training bottle: the PI demonstrations, as configured, and the main "
+                     f"evaluations) | {_pooled_cell(sc['pi'])} | {_pooled_cell(sc['eval_pi'])} | "
+                     f"{_pooled_cell(sc['eval_teleop'])} | — | — | {_p_cell(pairs0, len(studies))} |")
+    for preset in first.plan.presets:
+        per = [_gen_rows(st, preset) for st in studies]
+        sig = {a: [np.array(r[a]["sigma_trials"]) for r in per if a in r] for a in agents}
+        on = {a: (sum(r[a]["on_scale"] for r in per if a in r), sum(r[a]["trials"] for r in per if a in r))
+              for a in agents}
+        flows = {a: [r[a]["flow_median"] for r in per if a in r and r[a].get("flow_median") is not None] for a in agents}
+        pairs = [(np.array(r["Π PI"]["sigma_trials"]), np.array(r["Π Teleop"]["sigma_trials"]))
+                 for r in per if "Π PI" in r and "Π Teleop" in r]
+        flow_cell = " / ".join(_fmt(float(np.median(flows[a])), ".2f") if flows[a] else "—" for a in agents)
+        on_cell = " / ".join(f"{on[a][0]}/{on[a][1]}" for a in agents)
+        w_label = preset_label(preset) + (" (training bottle)" if preset_label(preset) == trained_on else "")
+        lines.append(f"| {w_label} | {_pooled_cell(sig['PI'])} | {_pooled_cell(sig['Π PI'])} | "
+                     f"{_pooled_cell(sig['Π Teleop'])} | {on_cell} | {flow_cell} | {_p_cell(pairs, len(studies))} |")
+        if per and "PI" in per[0]:
+            notes.append(f"`{preset_label(preset)}`: {per[0]['PI'].get('note', '')}")
+    lines.append("")
+    missing = [st.seed for st in studies for p in first.plan.presets if not _gen_rows(st, p)]
+    if missing:
+        lines.append(f"Not run yet for seed(s) {', '.join(map(str, sorted(set(missing))))}: the same command "
+                     "continues.\n")
+    if notes:
+        lines.append(f"The teacher's tuned settings (seed {first.seed}): " + "; ".join(notes) + ".\n")
+    return "\n".join(lines) + "\n"
+
+
+def _ablation_section(studies: list[Any]) -> str:
+    """σ of Π_PI with each input left out against Π_PI with every input, at the same budget."""
+    first = studies[0]
+    budget = first.ablation_budget
+    lines = ["## Input ablation\n",
+             f"Π_PI trained again on the same PI demonstrations, with the same seed and config, for {budget:,} "
+             "steps, with one input left out (`agents.act.drop_inputs`: the image features, the 2x2 tactile forces "
+             "or the gripper opening replaced by zeros before the transformer), and evaluated on the same bottles "
+             f"as Π_PI. The reference is Π_PI with every input at {budget:,} steps. {len(studies)} seed(s), "
+             "trials pooled; σ in Pa; P[all inputs better] is the chance that a trial of the full policy scores "
+             "lower σ than one of the ablated policy (as in the comparison above, two-level bootstrap over "
+             "seeds). A higher σ without an input says the policy used it.\n",
+             "| inputs | σ mean ± sd (n) | Δσ against all inputs | best val L1 | P[all inputs better] [95 %] |",
+             "|---|---|---|---|---|"]
+    full = [_folder_scores(st.folder(st.eval_stage("pi", budget))) for st in studies]
+    full_all = np.concatenate([f for f in full if len(f)]) if any(len(f) for f in full) else np.array([])
+    lines.append(f"| all (Π_PI at {budget:,} steps) | {_pooled_cell(full)} | — | "
+                 f"{_val_l1(first, 'train_pi', budget)} | — |")
+    for dropped in first.plan.ablate:
+        abl = [_folder_scores(st.folder(st.ablation_stage("eval", dropped))) for st in studies]
+        abl_all = np.concatenate([a for a in abl if len(a)]) if any(len(a) for a in abl) else np.array([])
+        delta = (f"{abl_all.mean() - full_all.mean():+.0f}" if len(abl_all) and len(full_all) else "—")
+        pairs = [(f, a) for f, a in zip(full, abl)]
+        lines.append(f"| without {dropped} | {_pooled_cell(abl)} | {delta} | "
+                     f"{_val_l1(first, first.ablation_stage('train', dropped), budget)} | "
+                     f"{_p_cell(pairs, len(studies))} |")
+    lines.append("")
+    return "\n".join(lines) + "\n"
+
+
+def _val_l1(study: Any, stage: str, budget: int) -> str:
+    """A training's best validation L1, when that training ran exactly ``budget`` steps (seed 0's study)."""
+    rec = study.records.get(stage)
+    if rec is None or not rec.done or rec.summary.get("steps") != budget:
+        return "—"
+    return _fmt(rec.summary.get("best_val_l1"), ".3f")

@@ -1204,39 +1204,44 @@ def write_config(cfg: Config, path: Path, header: str = "") -> None:
 
 
 def _row(preset: str, agent: str, v: Validation, note: str = "") -> dict[str, Any]:
-    return {"preset": preset, "agent": agent, **v.summary(), "note": note}
+    scored = [float(x) for x, c in zip(v.sigma, v.complete) if c and math.isfinite(x)]
+    return {"preset": preset, "agent": agent, **v.summary(), "note": note, "sigma_trials": scored}
 
 
 def generalisation(base: Config, presets: list[str], checkpoints: dict[str, Path], *, tuned: bool = True,
                    trials: int | None = None, out: Path | None = None, device: str = "cpu", console: Any = None,
-                   config: Path | None = None, sets: list[str] | None = None,
-                   seed: int | None = None) -> list[dict[str, Any]]:
+                   configure: Callable[[str], Config] | None = None) -> list[dict[str, Any]]:
     """For each preset: the PI teacher (tuned on it first when ``tuned``) and each checkpoint's policy,
-    ``trials`` trials each (default: one bottle until the refill check finds it empty)."""
-    from squeezelab.config import load_config
+    ``trials`` trials each (default: one bottle until the refill check finds it empty).
 
+    ``configure(preset)`` gives the rig config for one preset (default: ``base`` with its bottle
+    replaced by the preset, :func:`squeezelab.config.with_bottle_preset`).  Trials go to
+    ``out/<preset label>/`` (a temporary folder when ``out`` is None)."""
+    from squeezelab.config import preset_label, with_bottle_preset
+
+    make = configure or (lambda name: with_bottle_preset(base, name))
     rows: list[dict[str, Any]] = []
     bottles = 1            # with --trials: at most that many, but never past the first empty bottle
     with tempfile.TemporaryDirectory(prefix="squeezelab-generalise-") as tmp:
         root = Path(out) if out is not None else Path(tmp)
         for name in presets:
-            over = {"seed": seed} if seed is not None else {}
-            cfg = load_config(config, overrides=over, sets=[*(sets or []), f"sim.bottle.preset={name}"])
+            cfg = make(name)
+            where = root / preset_label(name)
             pi_cfg, note, v = cfg, "as configured", None
             if tuned:
                 try:
                     # The tune's own validation (after its offset refinement) is the PI row.
-                    res = tune(cfg, trials=trials, bottles=bottles, workdir=root / name / "tune")
+                    res = tune(cfg, trials=trials, bottles=bottles, workdir=where / "tune")
                     pi_cfg, v = res.tuned, res.validation
                     note = (f"tuned: Kp {pi_cfg.agents.pi.kp_mm_pa:.2g}, Ki {pi_cfg.agents.pi.ki_mm_pa_s:.2g}, "
                             f"offset {pi_cfg.agents.pi.setpoint_offset_pa:.0f} Pa")
                 except TuneRefused as e:
                     note = f"tune refused ({e}); as configured"
             if v is None:
-                v = validate(rig_config_for_tune(pi_cfg), root / name / "pi", "pi", trials, bottles, console)
+                v = validate(rig_config_for_tune(pi_cfg), where / "pi", "pi", trials, bottles, console)
             rows.append(_row(name, "PI", v, note))
             for label, ckpt in checkpoints.items():
-                rows.append(_policy_row(pi_cfg, name, label, ckpt, root / name / f"act-{label}", trials, bottles,
+                rows.append(_policy_row(pi_cfg, name, label, ckpt, where / f"act-{label}", trials, bottles,
                                         device, console))
     return rows
 

@@ -98,6 +98,72 @@ def test_seeds_and_a_budget_curve(tmp_path):
     assert (snapshot_dir(out / "seed-0" / "ckpt_teleop", 9) / "best.pt").exists()
 
 
+@pytest.mark.timeout(900)          # a toy study, a tuned preset and two ablation trainings: ~2 min on 2 idle cores
+def test_generalisation_and_ablation_sections(tmp_path):
+    """The optional stages: a bottle preset (the teacher tuned on it, both policies unchanged) and
+    Π_PI without an input, each a section of the report; adding an input runs only its stages."""
+    from squeezelab.agents.act.policy import ACTAgent
+
+    out = tmp_path / "study"
+    console = Console(file=open(tmp_path / "log.txt", "w"), width=120)
+    cfg = tiny_cfg()
+    cfg.agents.act.runtime = "torch"
+    plan = StudyPlan(**{**TINY_PLAN.__dict__, "presets": ("hot-sauce-150",), "preset_trials": 2,
+                        "ablate": ("tactile",)})
+    study = Study(cfg, out, plan, seed=0, console=console, quiet=True)
+    assert study.plan_problem() is None
+    assert study.stages[-4:] == ["gen_hot-sauce-150", "train_pi-no-tactile", "eval_pi-no-tactile", "report"]
+    text = study.run().read_text()
+
+    rows = {r["agent"]: r for r in json.loads((out / "gen_hot-sauce-150" / "rows.json").read_text())}
+    assert set(rows) == {"PI", "Π PI", "Π Teleop"}
+    for r in rows.values():
+        assert r["trials"] == 2 and len(r["sigma_trials"]) <= 2
+    assert rows["PI"]["note"].startswith("tuned:")
+    # the policies ran on the preset's bottle: its trials say so
+    import h5py
+    ep = sorted((out / "gen_hot-sauce-150" / "hot-sauce-150" / "act-PI").glob("episode_*.hdf5"))[0]
+    with h5py.File(ep, "r") as f:
+        assert f.attrs["agent"] == "act"
+        assert json.loads(f.attrs["config"])["sim"]["bottle"]["preset"] == "hot-sauce-150"
+    # the ablated policy really lacks the input; the reference is Π_PI at the same budget
+    abl = ACTAgent.from_checkpoint(out / "ckpt_pi-no-tactile", runtime="torch")
+    full = ACTAgent.from_checkpoint(out / "ckpt_pi", runtime="torch")
+    assert abl.spec.drop_inputs == ("tactile",) and full.spec.drop_inputs == ()
+    assert list((out / "eval_pi-no-tactile").glob("episode_*.hdf5"))
+    assert "## Out-of-distribution bottles" in text and "| hot-sauce-150 |" in text
+    assert "## Input ablation" in text and "| without tactile |" in text and "| all (Π_PI at 6 steps) |" in text
+
+    # a second input: only its training and evaluation (and the report) run
+    more = StudyPlan(**{**plan.__dict__, "ablate": ("tactile", "opening")})
+    again = Study(cfg, out, more, seed=0, console=console, quiet=True)
+    assert [s for s in again.stages if not again.is_done(s)] == ["train_pi-no-opening", "eval_pi-no-opening",
+                                                                  "report"]
+    # the ablation budget must be one Π_PI is evaluated at
+    off = Study(cfg, out, StudyPlan(**{**plan.__dict__, "ablation_steps": 4}), seed=0, console=console, quiet=True)
+    assert "--ablation-steps 4" in (off.plan_problem() or "")
+    bad = Study(cfg, out, StudyPlan(**{**plan.__dict__, "presets": ("no-such-bottle",)}), seed=0, console=console,
+                quiet=True)
+    assert "no-such-bottle" in (bad.plan_problem() or "")
+
+
+def test_presets_and_ablation_parse():
+    from squeezelab.config import bottle_presets
+    from squeezelab.reproduce import _dropped, _split_budget, parse_ablation, parse_presets
+
+    assert parse_presets("all") == tuple(bottle_presets()) and parse_presets("ketchup-500,") == ("ketchup-500",)
+    for bad in ("", "nope", "ketchup-500,ketchup-500"):
+        with pytest.raises(ValueError, match="--generalise"):
+            parse_presets(bad)
+    assert parse_ablation("all") == ("image", "tactile", "opening") and parse_ablation("image") == ("image",)
+    for bad in ("", "pressure", "image,image"):
+        with pytest.raises(ValueError, match="--ablate"):
+            parse_ablation(bad)
+    assert _split_budget("eval_teleop-b2500") == ("eval_teleop", 2500)
+    assert _split_budget("eval_pi-no-image") == ("eval_pi-no-image", None)
+    assert _dropped("train_pi-no-opening") == "opening" and _dropped("eval_pi") is None
+
+
 def test_profiles_seeds_and_budgets_parse():
     from squeezelab.reproduce import PROFILES, parse_budgets, parse_seeds
 
@@ -128,6 +194,12 @@ def test_reproduce_cli_refuses_in_one_line(tmp_path, capsys):
     assert code == 2 and "given twice" in out
     code, out = run("--budget-curve", "100,300")
     assert code == 2 and "multiples of agents.act.val_every (250)" in out
+    code, out = run("--ablate", "pressure")
+    assert code == 2 and "--ablate 'pressure'" in out
+    code, out = run("--generalise", "no-such-bottle")
+    assert code == 2 and "no-such-bottle" in out
+    code, out = run("--ablate", "image", "--ablation-steps", "1000")
+    assert code == 2 and "--ablation-steps 1000" in out
     if not torch.cuda.is_available():
         code, out = run("--profile", "paper")
         assert code == 2 and "no CUDA GPU" in out and "--device cpu" in out

@@ -23,6 +23,15 @@ def reproduce(
                                                "e.g. 1000,2500,10000, or auto (quick 50,100,150; cpu 500,1000,2500,"
                                                "10000; paper 10k,25k,50k,100k): one training to the largest, "
                                                "every budget kept on the way and evaluated"),
+    generalise: Optional[str] = typer.Option(None, "--generalise", help="bottle presets (names or .toml paths, or "
+                                             "all): the tuned PI teacher and both policies on each, a section of "
+                                             "the report"),
+    preset_trials: Optional[int] = typer.Option(None, "--preset-trials", min=1, help="trials per preset and agent "
+                                                "(default: quick 3, else one bottle until empty)"),
+    ablate: Optional[str] = typer.Option(None, "--ablate", help="inputs to leave out of Π_PI, one training each: "
+                                         "image, tactile, opening (or all); a section of the report"),
+    ablation_steps: Optional[int] = typer.Option(None, "--ablation-steps", min=1, help="steps of each ablation "
+                                                 "training (default: the main budget; else one of --budget-curve)"),
     device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: the profile's; paper: cuda)"),
     quick: bool = typer.Option(False, "--quick", help="the same as --profile quick"),
     steps: Optional[int] = typer.Option(None, "--steps", min=1, help="ACT training steps (default: the profile's)"),
@@ -32,7 +41,7 @@ def reproduce(
     """Collect manual, PI and teleop demonstrations, train ACT on PI and on teleop, evaluate both, score, report."""
     from squeezelab.config import load_config
     from squeezelab.reproduce import (PROFILES, SeedStudies, Study, StudyPlan, duration_estimate, format_duration,
-                                      parse_budgets, parse_seeds, probe_step_s)
+                                      parse_ablation, parse_budgets, parse_presets, parse_seeds, probe_step_s)
 
     try:
         import torch  # noqa: F401
@@ -48,6 +57,8 @@ def reproduce(
     try:
         seed_list = parse_seeds(seeds, base=seed) if seeds is not None else None
         budgets = parse_budgets(budget_curve, prof) if budget_curve is not None else ()
+        presets = parse_presets(generalise) if generalise is not None else ()
+        ablated = parse_ablation(ablate) if ablate is not None else ()
     except ValueError as e:
         console.print(f"[red]error:[/] {e}")
         raise typer.Exit(2)
@@ -59,6 +70,13 @@ def reproduce(
         plan = StudyPlan(**{**plan.__dict__, "train_steps": steps})
     if budgets:
         plan = StudyPlan(**{**plan.__dict__, "budgets": budgets})
+    extras: dict[str, object] = {"presets": presets, "ablate": ablated, "ablation_steps": ablation_steps}
+    if preset_trials is not None:
+        extras["preset_trials"] = preset_trials
+    plan = StudyPlan(**{**plan.__dict__, **extras})
+    if ablation_steps is not None and not ablated:
+        console.print("[red]error:[/] --ablation-steps needs --ablate")
+        raise typer.Exit(2)
     dev = device or prof.device
     from squeezelab.agents.act.runtime import RuntimeSetupError, resolve_device
 
@@ -89,6 +107,10 @@ def reproduce(
             first = runner.studies[0]
         else:
             runner = first = Study(cfg, out, plan, seed, console, quiet=quiet, device=dev)
+        problem = first.plan_problem()
+        if problem:
+            console.print(f"[red]error:[/] {problem}", highlight=False)
+            raise typer.Exit(2)
         n_studies = len(seed_list) if seed_list is not None else 1
         console.print(f"profile {profile}: {prof.summary}; {n_studies} seed(s); training {first.train_total:,} steps"
                       + (f", budgets {', '.join(f'{b:,}' for b in first.budget_list())}" if plan.budgets else "")

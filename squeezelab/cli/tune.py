@@ -151,6 +151,7 @@ def generalise(
     """σ per bottle preset: the PI teacher (tuned on each preset, or as configured) and each trained policy,
     in one table (the paper's future work: out-of-distribution bottles)."""
     from squeezelab.cli.collect import config_with_flags
+    from squeezelab.config import load_config
     from squeezelab.tune import generalisation
 
     names = [p.strip() for p in presets.split(",") if p.strip()]
@@ -163,8 +164,14 @@ def generalise(
         label, path = item.split("=", 1)
         ckpts[label.strip()] = Path(path)
     base = config_with_flags(config, seed, False, set_)
+
+    def configure(name: str):
+        # the preset replaces the config file's bottle; the command line's other sim.bottle keys still apply
+        return load_config(config, overrides={"seed": seed} if seed is not None else {},
+                           sets=[*set_, f"sim.bottle.preset={name}"])
+
     rows = generalisation(base, names, ckpts, tuned=tuned, trials=trials, out=out, device=device, console=console,
-                          config=config, sets=set_, seed=seed)
+                          configure=configure)
     console.print(generalisation_table(rows, base.seed))
     return 0
 
