@@ -32,8 +32,8 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--target", type=float, default=1.2)
     ap.add_argument("--json", type=Path, default=None)
-    ap.add_argument("--refill-for-flow", action="store_true",
-                    help="the tune's opt-in refill-check rule (TuneSettings.refill_for_flow)")
+    ap.add_argument("--keep-refill-threshold", dest="refill_for_flow", action="store_false",
+                    help="without the tune's refill-check rule (TuneSettings.refill_for_flow, on by default)")
     args = ap.parse_args()
     presets = [p for p in args.presets.split(",") if p] or bottle_presets()
     seeds = [int(s) for s in args.seeds.split(",")]

@@ -109,10 +109,11 @@ class TuneSettings:
     refine_step: tuple[float, float] = (0.7, 1.4)   # ... (or a trial timed out), by at most these factors;
     refine_min_flow_margin: float = 1.3   # ... every trial fed at least this x s_max / max_duration ...
     refine_median_max: float = 1.15       # ... as far as a median of this x the target allows
-    # Opt-in (off by default: it changes what the refill check calls empty): raise
-    # protocol.empty_threshold_pa to the head at rest below which the validation's own flow law gives
-    # less than the refinement's floor flow (docs/tuning.md, "What does not meet the targets").
-    refill_for_flow: bool = False
+    # When validation trials still end off the scale: raise protocol.empty_threshold_pa to the head at
+    # rest below which the validation's own flow law gives less than the refinement's floor flow, so
+    # the refill check calls a bottle empty once it can no longer fill the scale in time (kept only if
+    # it validates better; docs/tuning.md, §5).  False keeps the configured threshold.
+    refill_for_flow: bool = True
     min_fit_r2: float = 0.4
     min_swing_noise: float = 3.0          # the relay's swing must reach this x the noise
     # The settling of P_rest after inverting (the drip down to the yield pressure): the
@@ -1165,8 +1166,9 @@ def tune(cfg: Config, *, settings: TuneSettings | None = None, trials: int | Non
 
 def _refill_for_flow(cfg: Config, ident: Identification, result: TuneResult, s: TuneSettings, min_flow: float,
                      root: Path, trials: int | None, bottles: int | None, console: Any) -> None:
-    """Opt-in (``TuneSettings.refill_for_flow``): the refill check calls the bottle empty below the head at
-    which the tuned offset no longer gives ``min_flow``; validated again and kept only if it does better."""
+    """``TuneSettings.refill_for_flow`` (on by default): the refill check calls the bottle empty below the
+    head at which the tuned offset no longer gives ``min_flow``; validated again and kept only if it does
+    better."""
     v0 = result.validation
     h_min = refill_threshold_for_flow(v0, min_flow)
     thr0 = cfg.protocol.empty_threshold_pa

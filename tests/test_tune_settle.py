@@ -142,12 +142,12 @@ def test_the_flow_law_of_a_validation_gives_its_exponent_and_the_starving_head()
     assert math.isnan(validation_exponent(few, 1.2))
 
 
-def test_the_opt_in_refill_rule_ends_the_bottle_before_a_starved_trial(tmp_path, capsys):
+def test_the_refill_rule_ends_the_bottle_before_a_starved_trial(tmp_path, capsys):
     from squeezelab.cli import main
     from squeezelab.config import load_config
 
     out = tmp_path / "ketchup.toml"
-    assert main(["tune", "--set", "sim.bottle.preset=ketchup-500", "--refill-for-flow", "--out", str(out)]) == 0
+    assert main(["tune", "--set", "sim.bottle.preset=ketchup-500", "--out", str(out)]) == 0   # on by default
     text = capsys.readouterr().out
     cfg = load_config(out)
     # The bottle's last trial (a column below the yield pressure) would starve at the tuned offset:

@@ -30,9 +30,9 @@ def tune(
     seed: Optional[int] = typer.Option(None, "--seed", help="random seed (simulator, P_init draws)"),
     realtime: bool = typer.Option(False, "--realtime", help="pace the simulated rig at wall-clock speed"),
     refill_for_flow: bool = typer.Option(
-        False, "--refill-for-flow",
-        help="raise the refill check's threshold to the head at rest below which the tuned setpoint cannot fill "
-             "the scale before the timeout (changes what 'empty' means; docs/tuning.md)"),
+        True, "--refill-for-flow/--keep-refill-threshold",
+        help="when validation trials end off the scale, raise the refill check's threshold to the head at rest "
+             "below which the tuned setpoint cannot fill the scale before the timeout (default; docs/tuning.md)"),
     set_: list[str] = typer.Option([], "--set", help="override a config value: section.key=value (repeatable)"),
 ) -> int:
     """Identify the bottle at its working point (a relay test, ≤ 60 s), fit a model, set Kp, Ki, α
