@@ -28,7 +28,7 @@ class StudyLike(Protocol):
 
     out: Path
     seed: int
-    plan: Any          # .quick, .profile, .constant_speed, .budgets
+    plan: Any          # .quick, .profile, .constant_speed, .budgets, .presets, .preset_trials, .ablate
     cfg: Config
     device: str
     records: Mapping[str, Any]   # stage -> record with .seconds and .summary

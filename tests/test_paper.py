@@ -81,7 +81,7 @@ def test_no_import_cycles_left_between_these_modules() -> None:
 
 def _study(tmp_path: Path) -> SimpleNamespace:
     folders = {s: tmp_path / s for s in reproduce.STAGES}
-    plan = SimpleNamespace(quick=True, profile="quick", constant_speed=0.6, budgets=())
+    plan = SimpleNamespace(quick=True, profile="quick", constant_speed=0.6, budgets=(), presets=(), ablate=())
     return SimpleNamespace(out=tmp_path, seed=0, plan=plan, device="cpu", cfg=load_config(None), records={},
                            folder=lambda stage: folders[stage], stage_seed=lambda k: k,
                            eval_stage=lambda policy, budget=None: f"eval_{policy}", budget_list=lambda: [150])
