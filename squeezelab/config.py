@@ -247,11 +247,12 @@ class ACTConfig(Strict):
     threads: int | None = Field(None, ge=1, description="inference threads (torch or OpenVINO); None: all cores")
     compile: bool = Field(False, description="torch.compile the inference model (falls back if it fails)")
     runtime: Literal["auto", "torch", "openvino"] = Field(
-        "auto", description="auto: OpenVINO on a CPU when the [openvino] extra is installed, else torch; "
-                            "CUDA always runs torch")
+        "auto", description="auto: on a CPU with the [openvino] extra, the fastest of OpenVINO and torch, "
+                            "timed at start; else torch; CUDA always runs torch")
     inference_precision: Literal["auto", "fp32", "bf16", "int8"] = Field(
         "auto", description="auto: int8 on OpenVINO (checked against fp32 on held-out frames, bf16/fp32 if it "
-                            "misses), `precision`'s rule on torch; int8 needs OpenVINO")
+                            "misses; kept only if faster than the float graph), `precision`'s rule on torch; int8 "
+                            "needs OpenVINO")
 
     @model_validator(mode="after")
     def _shapes(self) -> "ACTConfig":

@@ -290,3 +290,81 @@ def test_read_only_checkpoint_folder_still_runs(act_ckpt, tmp_path):
         assert agent.runtime == "openvino"
     finally:
         ck.chmod(0o755)
+
+
+# -- auto: the fastest way to run it on this CPU ---------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def cached_copy(trained_ckpt, tmp_path_factory) -> Path:
+    """One private copy of the trained checkpoint for the auto tests: its graphs are converted once."""
+    return _own_copy(trained_ckpt, tmp_path_factory.mktemp("auto"))
+
+
+def _slow(monkeypatch, *, ov: dict[str, float], torch_s: float) -> None:
+    """Make each candidate of the auto probe slow by a known amount (seconds a pass) on top of its own time."""
+    import time as _time
+
+    real_ov = ov_runtime.OpenVINOPolicy.predict
+    real_torch = ACTAgent._torch_chunk
+
+    def ov_predict(self, image, state):
+        _time.sleep(ov.get(self.precision, 0.0))
+        return real_ov(self, image, state)
+
+    def torch_chunk(self, image, state, precision):
+        _time.sleep(torch_s)
+        return real_torch(self, image, state, precision)
+
+    monkeypatch.setattr(ov_runtime.OpenVINOPolicy, "predict", ov_predict)
+    monkeypatch.setattr(ACTAgent, "_torch_chunk", torch_chunk)
+
+
+@needs_ov
+def test_auto_keeps_the_fastest_of_int8_its_float_graph_and_torch(cached_copy, monkeypatch):
+    ck = cached_copy
+    ref = ACTAgent.from_checkpoint(ck, runtime="torch", precision="fp32")
+    images, states = _heldout(ref)
+    std = ref.model.action_std.numpy()
+    # the losers are slowed by far more than a tiny model's pass takes on a loaded 2-core machine (~0.1 s)
+    delays = {"openvino fp32": dict(ov={"int8": 0.3}, torch_s=0.25),
+              "openvino int8": dict(ov={"fp32": 0.3, "bf16": 0.3}, torch_s=0.25),
+              "torch": dict(ov={"int8": 0.3, "fp32": 0.25, "bf16": 0.25}, torch_s=0.0)}
+    for winner, slow in delays.items():
+        with monkeypatch.context() as m:
+            _slow(m, **slow)
+            agent = ACTAgent.from_checkpoint(ck, runtime="auto", precision="auto")
+        choice = agent.runtime_choice
+        assert choice.startswith("auto: ") and "fastest" in choice and len(choice.splitlines()) == 1, choice
+        assert "torch" in choice and "int8" in choice and " ms" in choice, choice
+        if winner == "torch":
+            assert agent.runtime == "torch" and agent._ov is None and agent.precision in ("fp32", "bf16"), choice
+        elif winner == "openvino int8":
+            assert agent.runtime == "openvino" and agent.precision == "int8", choice
+        else:
+            assert agent.runtime == "openvino" and agent.precision in ("fp32", "bf16"), choice
+            assert agent._ov.precision == agent.precision
+        attrs = agent.episode_attrs()
+        assert attrs["policy_runtime"] == agent.runtime and attrs["policy_precision"] == agent.precision
+        assert attrs["policy_runtime_choice"] == choice
+        # what runs after the choice is the winner, and it is within the tolerance of torch fp32
+        for im, s in zip(images[:4], states[:4]):
+            err = float((np.abs(agent.predict_chunk(im, s) - ref.predict_chunk(im, s)) / std).max())
+            assert err <= ov_runtime.ACCURACY_TOL_STD, (winner, err)
+
+
+@needs_ov
+def test_an_explicit_runtime_and_precision_are_used_as_given(cached_copy, monkeypatch):
+    ck = cached_copy
+    _slow(monkeypatch, ov={"int8": 0.3}, torch_s=0.0)      # int8 the slowest: asked for, it still runs
+    agent = ACTAgent.from_checkpoint(ck, runtime="openvino", precision="int8")
+    assert agent.runtime == "openvino" and agent.precision == "int8" and agent.runtime_choice == ""
+    assert agent.episode_attrs()["policy_runtime_choice"] == "as configured"
+    # runtime auto, precision int8: int8 needs OpenVINO, so there is nothing to choose either
+    again = ACTAgent.from_checkpoint(ck, runtime="auto", precision="int8")
+    assert again.runtime == "openvino" and again.precision == "int8" and again.runtime_choice == ""
+    # precision fp32, runtime auto: OpenVINO fp32 against torch fp32, torch made the faster
+    monkeypatch.undo()
+    _slow(monkeypatch, ov={"fp32": 0.3}, torch_s=0.0)
+    fp = ACTAgent.from_checkpoint(ck, runtime="auto", precision="fp32")
+    assert fp.runtime == "torch" and fp.precision == "fp32" and "OpenVINO" in fp.runtime_choice

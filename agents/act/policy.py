@@ -19,7 +19,9 @@ On a CPU the policy runs on OpenVINO when the ``[openvino]`` extra is
 installed (``agents.act.runtime = "auto"``; :mod:`.ov_runtime`): the
 checkpoint is converted once, int8-quantised by default (calibrated on its
 own training frames and checked against fp32), and cached beside the
-checkpoint.  CUDA keeps torch.  :meth:`ACTAgent.episode_attrs` records the
+checkpoint.  ``auto`` then times the int8 graph, its float twin and torch on
+this CPU and keeps the fastest (:attr:`ACTAgent.runtime_choice` says which and
+why).  CUDA keeps torch.  :meth:`ACTAgent.episode_attrs` records the
 runtime and precision that ran in every trial file.
 
 ``runs_off_loop``: the control loop calls :meth:`ACTAgent.act` from one
@@ -54,6 +56,10 @@ from squeezelab.agents.base import Observation, TrialContext
 from squeezelab.episodes import QPOS_NAMES
 
 log = logging.getLogger(__name__)
+
+#: ``auto``'s timed probe (see :meth:`ACTAgent._keep_fastest`): untimed passes, then timed ones per candidate
+PROBE_WARMUP = 2
+PROBE_RUNS = 7
 
 
 class SpecMismatch(ValueError):
@@ -246,9 +252,13 @@ class ACTAgent:
         self.compiled = False
         self._ov = None
         self._lock = threading.Lock()
+        #: what ``auto`` chose and why (the timed candidates), "" when nothing was left to choose
+        self.runtime_choice = ""
         if self.runtime == "openvino":
             self._start_openvino(ckpt_key or "model")
-        elif compile:
+            if runtime == "auto" or precision == "auto":
+                self._keep_fastest(runtime, precision, ckpt_key or "model")
+        if self.runtime == "torch" and compile:
             self._try_compile()
         #: wall-clock seconds of each act() call (preprocessing + forward + postprocessing)
         self.latencies: list[float] = []
@@ -279,7 +289,7 @@ class ACTAgent:
         log.warning("%s", self.runtime_note)
         return "torch"
 
-    def _start_openvino(self, key: str) -> None:
+    def _make_openvino(self, key: str, precision: str) -> Any:
         from squeezelab.agents.act import ov_runtime
 
         def reference(image: np.ndarray, state: np.ndarray) -> np.ndarray:
@@ -291,17 +301,74 @@ class ACTAgent:
         meta = self.meta
         datasets = meta.get("datasets", [])
         try:
-            self._ov = ov_runtime.OpenVINOPolicy(
-                self.model, camera_hw=self.camera_hw, precision=self.precision, threads=self.threads, key=key,
+            return ov_runtime.OpenVINOPolicy(
+                self.model, camera_hw=self.camera_hw, precision=precision, threads=self.threads, key=key,
                 cache_root=(self.path.parent / ov_runtime.CACHE_DIR) if self.path else None,
                 train_files=_existing(list(meta.get("train_trials", [])), datasets),
                 heldout_files=_existing(list(meta.get("val_trials", [])), datasets),
                 native_bf16=cpu_native_bf16(), reference=reference)
         except ov_runtime.OpenVINOError as e:
             raise RuntimeSetupError(str(e)) from None
+
+    def _start_openvino(self, key: str) -> None:
+        self._ov = self._make_openvino(key, self.precision)
         self.precision = self._ov.precision
         if self._ov.note:
             self.runtime_note = self._ov.note
+
+    def _keep_fastest(self, runtime: str, precision: str, key: str) -> None:
+        """``auto``: time every way this request allows to run the checkpoint and keep the fastest.
+
+        Which is fastest depends on the CPU and the image size, not on a rule: on an AVX2 CPU without
+        AMX or VNNI an int8 graph can be slower than the fp32 one (72x96 on an EPYC: int8 29 ms, fp32
+        18 ms), and at 340x480 torch fp32 beats OpenVINO fp32 (361 vs 559 ms).  The candidates: the
+        OpenVINO graph picked so far (int8 when it passed its accuracy check), its float graph when that
+        was int8 and the precision is ``auto``, and torch when the runtime is ``auto`` and the precision
+        not int8.  Each runs :data:`PROBE_WARMUP` passes, then :data:`PROBE_RUNS` timed ones, taken in
+        turn so a load change hits every candidate alike; the lowest median wins.  Every candidate is
+        within the accuracy tolerance of torch fp32, so the choice changes speed, not what is learnt.
+        """
+        assert self._ov is not None
+        candidates: list[tuple[str, Any, str]] = [(self._ov.describe(), self._ov, self._ov.precision)]
+        if precision == "auto" and self._ov.precision == "int8":
+            float_prec = "bf16" if cpu_native_bf16() else "fp32"
+            try:
+                fp = self._make_openvino(key, float_prec)
+                candidates.append((fp.describe(), fp, fp.precision))
+            except RuntimeSetupError as e:
+                log.warning("auto runtime: no %s OpenVINO graph to compare (%s)", float_prec, e)
+        if runtime == "auto" and precision != "int8":
+            tprec = resolve_precision(precision, self.device)
+            candidates.append((f"torch {tprec}", None, tprec))
+        if len(candidates) < 2:
+            return
+        image = np.zeros((*self.camera_hw, 3), np.uint8)
+        state = np.zeros(self.spec.state_dim, np.float32)
+
+        def one_pass(ov: Any, prec: str) -> float:
+            t0 = time.perf_counter()
+            if ov is not None:
+                ov.predict(image, state)
+            else:
+                self._torch_chunk(image, state, prec)
+            return time.perf_counter() - t0
+
+        times: list[list[float]] = [[] for _ in candidates]
+        for k in range(PROBE_WARMUP + PROBE_RUNS):
+            for i, (_, ov, prec) in enumerate(candidates):
+                dt = one_pass(ov, prec)
+                if k >= PROBE_WARMUP:
+                    times[i].append(dt)
+        medians = [float(np.median(t)) * 1e3 for t in times]
+        best = int(np.argmin(medians))
+        name, ov, prec = candidates[best]
+        self._ov = ov
+        self.runtime = "openvino" if ov is not None else "torch"
+        self.precision = prec
+        others = ", ".join(f"{n} {m:.1f} ms" for j, (n, m) in enumerate(zip((c[0] for c in candidates), medians))
+                           if j != best)
+        self.runtime_choice = f"auto: {name} at {medians[best]:.1f} ms a step, the fastest here (then {others})"
+        log.info("%s", self.runtime_choice)
 
     @property
     def checkpoint_id(self) -> str:
@@ -329,6 +396,7 @@ class ACTAgent:
             "policy_runtime": self.runtime,
             "policy_precision": self.precision,
             "policy_runtime_detail": self.describe(),
+            "policy_runtime_choice": self.runtime_choice or "as configured",
         }
 
     # -- the observation spec ------------------------------------------------------
@@ -377,9 +445,12 @@ class ACTAgent:
                              f"{image.dtype} {image.shape}")
         if self._ov is not None:
             return self._ov.predict(image, state)
+        return self._torch_chunk(image, state, self.precision)
+
+    def _torch_chunk(self, image: np.ndarray, state: np.ndarray, precision: str) -> np.ndarray:
         x = torch.from_numpy(np.ascontiguousarray(image))[None].to(self.device)
         s = torch.from_numpy(np.asarray(state, dtype=np.float32).reshape(1, -1)).to(self.device)
-        with torch.inference_mode(), autocast(self.device, self.precision):
+        with torch.inference_mode(), autocast(self.device, precision):
             out = self._forward(x, s)
         return out[0].float().cpu().numpy()
 

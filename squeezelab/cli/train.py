@@ -156,6 +156,8 @@ def eval_cmd(
         raise _fail(str(e), 2) from None
     if agent.runtime_note:
         err_console.print(f"[yellow]note:[/] {escape(agent.runtime_note)}", highlight=False, soft_wrap=True)
+    if agent.runtime_choice:
+        console.print(escape(agent.runtime_choice), highlight=False, soft_wrap=True)
     attrs = agent.episode_attrs()     # checkpoint, trained_on, runtime and precision: in every trial file
     console.print(f"ACT {agent.checkpoint_id} (trained on {agent.trained_on!r}, step {agent.meta.get('step')}) "
                   f"from {agent.path}; {agent.describe()}, "
