@@ -278,6 +278,10 @@ class Study:
 
         return f"gen_{preset_label(preset)}"
 
+    def stage_preset(self, stage: str) -> str:
+        """The preset (as the plan names it) that a ``gen_<label>`` stage runs on."""
+        return next(x for x in self.plan.presets if self.preset_stage(x) == stage)
+
     @staticmethod
     def ablation_stage(kind: str, dropped: str) -> str:
         """``train`` or ``eval`` stage of the ablation that leaves ``dropped`` out."""
@@ -349,7 +353,7 @@ class Study:
         p = self.plan
         dropped = _dropped(stage)
         if stage.startswith("gen_"):
-            preset = next(x for x in p.presets if self.preset_stage(x) == stage)
+            preset = self.stage_preset(stage)
             sizes: tuple[Any, ...] = (preset, p.preset_trials, self._checkpoint_key("pi", self.main_steps),
                                       self._checkpoint_key("teleop", self.main_steps))
             upstream: list[str] = []
@@ -453,7 +457,7 @@ class Study:
             return lambda tick: self._eval(stage, "pi", self.ablation_budget, tick,
                                            checkpoint=self.folder(self.ablation_stage("train", dropped)))
         if stage.startswith("gen_"):
-            preset = next(x for x in self.plan.presets if self.preset_stage(x) == stage)
+            preset = self.stage_preset(stage)
             return lambda tick: self._generalise(stage, preset, tick)
         kind, budget = _split_budget(stage)
         if budget is not None:

@@ -295,9 +295,8 @@ def _budget_section(studies: list[Any], figs: Path) -> str:
                       else (pooled.std(ddof=1) if len(pooled) > 1 else 0.0))
             cells.append(f"{pooled.mean():.0f} ± {spread:.0f} (n {len(pooled)})")
             means.append((float(pooled.mean()), float(spread)))
-        complete = all(len(a) and len(b_) for a, b_ in per)      # every seed evaluated both policies
-        est, lo, hi = seeds_auc(per) if complete else (math.nan, math.nan, math.nan)
-        p_cell = "—" if not math.isfinite(est) else f"{est:.0%} [{lo:.0%}, {hi:.0%}]"
+        est, lo, hi = _p_estimate(per, len(studies))      # every seed evaluated both policies, else NaN
+        p_cell = _p_text(est, lo, hi)
         batch = studies[0].cfg.agents.act.batch_size
         lines.append(f"| {b:,} | {b * batch:,} | {cells[0]} | {cells[1]} | {p_cell} |")
         curve.append((b, *means[0], *means[1], est))
@@ -446,21 +445,33 @@ def write_seeds_report(runner: SeedsLike) -> Path:
 # ---------------------------------------------------------------------------
 
 
+def _pooled(arrays: list[np.ndarray]) -> np.ndarray:
+    """Every seed's trials in one array (empty when none has any)."""
+    arrays = [a for a in arrays if len(a)]
+    return np.concatenate(arrays) if arrays else np.array([])
+
+
 def _pooled_cell(arrays: list[np.ndarray]) -> str:
     """σ over every seed's trials: mean ± sd between trials (n)."""
-    arrays = [a for a in arrays if len(a)]
-    if not arrays:
-        return "—"
-    pooled = np.concatenate(arrays)
-    return f"{_pm(pooled)} (n {len(pooled)})"
+    pooled = _pooled(arrays)
+    return f"{_pm(pooled)} (n {len(pooled)})" if len(pooled) else "—"
+
+
+def _p_estimate(pairs: list[tuple[np.ndarray, np.ndarray]], n_studies: int) -> tuple[float, float, float]:
+    """P[A better than B] over the seeds with its interval (:func:`seeds_auc`); NaNs when a seed lacks trials."""
+    if len(pairs) != n_studies or not all(len(a) and len(b) for a, b in pairs):
+        return math.nan, math.nan, math.nan
+    return seeds_auc(pairs)
+
+
+def _p_text(est: float, lo: float, hi: float) -> str:
+    """A P estimate and its interval as a table cell, — when it could not be computed."""
+    return "—" if not math.isfinite(est) else f"{est:.0%} [{lo:.0%}, {hi:.0%}]"
 
 
 def _p_cell(pairs: list[tuple[np.ndarray, np.ndarray]], n_studies: int) -> str:
-    """P[A better than B] over the seeds (:func:`seeds_auc`), or — when a seed lacks trials."""
-    if len(pairs) != n_studies or not all(len(a) and len(b) for a, b in pairs):
-        return "—"
-    est, lo, hi = seeds_auc(pairs)
-    return f"{est:.0%} [{lo:.0%}, {hi:.0%}]"
+    """:func:`_p_estimate` as a table cell."""
+    return _p_text(*_p_estimate(pairs, n_studies))
 
 
 def _gen_rows(study: Any, preset: str) -> dict[str, dict[str, Any]]:
@@ -542,12 +553,12 @@ def _ablation_section(studies: list[Any]) -> str:
              "| inputs | σ mean ± sd (n) | Δσ against all inputs | best val L1 | P[all inputs better] [95 %] |",
              "|---|---|---|---|---|"]
     full = [_folder_scores(st.folder(st.eval_stage("pi", budget))) for st in studies]
-    full_all = np.concatenate([f for f in full if len(f)]) if any(len(f) for f in full) else np.array([])
+    full_all = _pooled(full)
     lines.append(f"| all (Π_PI at {budget:,} steps) | {_pooled_cell(full)} | — | "
                  f"{_val_l1(first, 'train_pi', budget)} | — |")
     for dropped in first.plan.ablate:
         abl = [_folder_scores(st.folder(st.ablation_stage("eval", dropped))) for st in studies]
-        abl_all = np.concatenate([a for a in abl if len(a)]) if any(len(a) for a in abl) else np.array([])
+        abl_all = _pooled(abl)
         delta = (f"{abl_all.mean() - full_all.mean():+.0f}" if len(abl_all) and len(full_all) else "—")
         pairs = [(f, a) for f, a in zip(full, abl)]
         lines.append(f"| without {dropped} | {_pooled_cell(abl)} | {delta} | "
