@@ -325,8 +325,9 @@ class ACTAgent:
         OpenVINO graph picked so far (int8 when it passed its accuracy check), its float graph when that
         was int8 and the precision is ``auto``, and torch when the runtime is ``auto`` and the precision
         not int8.  Each runs :data:`PROBE_WARMUP` passes, then :data:`PROBE_RUNS` timed ones, taken in
-        turn so a load change hits every candidate alike; the lowest median wins.  Every candidate is
-        within the accuracy tolerance of torch fp32, so the choice changes speed, not what is learnt.
+        turn so a load change hits every candidate alike; the lowest median wins.  The OpenVINO graphs
+        passed their accuracy check against torch fp32, and torch runs as ``runtime = "torch"`` would,
+        so the choice changes the speed, not the policy beyond that tolerance.
         """
         assert self._ov is not None
         candidates: list[tuple[str, Any, str]] = [(self._ov.describe(), self._ov, self._ov.precision)]
