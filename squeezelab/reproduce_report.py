@@ -275,9 +275,13 @@ def _budget_section(studies: list[Any], figs: Path) -> str:
              f"Each training ran to {budgets[-1]:,} steps and kept the best checkpoint of every budget on the way "
              "(the optimiser has no schedule, so the first k steps of the run are a k-step run); every budget was "
              f"evaluated on the same bottles. {len(studies)} seed(s): σ is the mean over all evaluation trials "
-             "± the sd between seeds' means (one seed: between trials); P as in the comparison above.\n",
-             "| training steps | samples seen | Π_PI σ (Pa) | Π_Teleop σ (Pa) | P[Π_PI better] [95 %] |",
-             "|---|---|---|---|---|"]
+             "± the sd between seeds' means (one seed: between trials); P as in the comparison above. "
+             "\"Kept at step\" is the step of the checkpoint each budget kept, per seed (Π_PI / Π_Teleop): where "
+             "the validation L1 did not improve, a budget keeps a smaller one's checkpoint and scores the same "
+             "on the same bottles.\n",
+             "| training steps | samples seen | kept at step (Π_PI / Π_Teleop) | Π_PI σ (Pa) | Π_Teleop σ (Pa) "
+             "| P[Π_PI better] [95 %] |",
+             "|---|---|---|---|---|---|"]
     curve: list[tuple[int, float, float, float, float, float]] = []
     for b in budgets:
         per = [(_folder_scores(st.folder(st.eval_stage("pi", b))), _folder_scores(st.folder(st.eval_stage("teleop", b))))
@@ -298,13 +302,25 @@ def _budget_section(studies: list[Any], figs: Path) -> str:
         est, lo, hi = _p_estimate(per, len(studies))      # every seed evaluated both policies, else NaN
         p_cell = _p_text(est, lo, hi)
         batch = studies[0].cfg.agents.act.batch_size
-        lines.append(f"| {b:,} | {b * batch:,} | {cells[0]} | {cells[1]} | {p_cell} |")
+        kept = " / ".join(", ".join(_kept_step(st, policy, b) for st in studies) for policy in ("pi", "teleop"))
+        lines.append(f"| {b:,} | {b * batch:,} | {kept} | {cells[0]} | {cells[1]} | {p_cell} |")
         curve.append((b, *means[0], *means[1], est))
     lines.append("")
     made = _budget_figure(curve, figs / "budget_curve.png")
     if made:
         lines.append("![σ and P against the training budget](figures/budget_curve.png)\n")
     return "\n".join(lines) + "\n"
+
+
+def _kept_step(study: Any, policy: str, budget: int) -> str:
+    """The training step of the checkpoint that an evaluation at ``budget`` loads (the best so far), or —."""
+    from squeezelab.agents.act.checkpoint import CheckpointError, load_checkpoint
+
+    try:
+        step = load_checkpoint(study.checkpoint(policy, budget)).meta.get("step")
+    except (CheckpointError, OSError):
+        return "—"
+    return f"{int(step):,}" if step is not None else "—"
 
 
 def _budget_figure(curve: list[tuple[int, float, float, float, float, float]], path: Path) -> bool:

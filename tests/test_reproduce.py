@@ -85,6 +85,12 @@ def test_seeds_and_a_budget_curve(tmp_path):
     assert "two-level bootstrap" in report and "## Training-budget curve" in report
     batch = cfg.agents.act.batch_size
     assert f"| 3 | {3 * batch} |" in report and f"| 6 | {6 * batch} |" in report   # steps, samples seen
+    # the step of the checkpoint each budget kept, per seed and policy (the best validation so far)
+    from squeezelab.agents.act.checkpoint import load_checkpoint
+    kept = [[load_checkpoint(snapshot_dir(out / f"seed-{s}" / f"ckpt_{p}", 6)).meta["step"] for s in (0, 1)]
+            for p in ("pi", "teleop")]
+    assert all(1 <= k <= 6 for ks in kept for k in ks)
+    assert f"| 6 | {6 * batch} | {kept[0][0]}, {kept[0][1]} / {kept[1][0]}, {kept[1][1]} |" in report
     assert (out / "figures" / "budget_curve.png").stat().st_size > 1000
 
     # a third budget: the trainings continue to 9 steps; only the new budget's evaluations run
