@@ -585,8 +585,18 @@ def _ablation_section(studies: list[Any]) -> str:
 
 
 def _val_l1(study: Any, stage: str, budget: int) -> str:
-    """A training's best validation L1, when that training ran exactly ``budget`` steps (seed 0's study)."""
+    """A training's best validation L1 at ``budget`` steps (seed 0's study): its record when it ran exactly
+    that long, else the checkpoint it kept at that budget on the way (the main Π_PI training)."""
     rec = study.records.get(stage)
-    if rec is None or not rec.done or rec.summary.get("steps") != budget:
+    if rec is None or not rec.done:
         return "—"
-    return _fmt(rec.summary.get("best_val_l1"), ".3f")
+    if rec.summary.get("steps") == budget:
+        return _fmt(rec.summary.get("best_val_l1"), ".3f")
+    if stage != "train_pi" or budget not in study.budget_list():
+        return "—"
+    from squeezelab.agents.act.checkpoint import CheckpointError, load_checkpoint
+
+    try:
+        return _fmt(load_checkpoint(study.checkpoint("pi", budget)).meta.get("best_val_l1"), ".3f")
+    except (CheckpointError, OSError):
+        return "—"

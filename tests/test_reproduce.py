@@ -91,6 +91,11 @@ def test_seeds_and_a_budget_curve(tmp_path):
             for p in ("pi", "teleop")]
     assert all(1 <= k <= 6 for ks in kept for k in ks)
     assert f"| 6 | {6 * batch} | {kept[0][0]}, {kept[0][1]} / {kept[1][0]}, {kept[1][1]} |" in report
+    # a budget on the way has the validation L1 of the checkpoint it kept (the ablation's reference row)
+    from squeezelab.reproduce_report import _val_l1
+    l1 = load_checkpoint(snapshot_dir(out / "seed-0" / "ckpt_pi", 3)).meta["best_val_l1"]
+    assert _val_l1(runner.studies[0], "train_pi", 3) == f"{l1:.3f}"
+    assert _val_l1(runner.studies[0], "train_pi", 4) == "—"          # not a budget of this study
     assert (out / "figures" / "budget_curve.png").stat().st_size > 1000
 
     # a third budget: the trainings continue to 9 steps; only the new budget's evaluations run
