@@ -368,3 +368,43 @@ def test_an_explicit_runtime_and_precision_are_used_as_given(cached_copy, monkey
     _slow(monkeypatch, ov={"fp32": 0.3}, torch_s=0.0)
     fp = ACTAgent.from_checkpoint(ck, runtime="auto", precision="fp32")
     assert fp.runtime == "torch" and fp.precision == "fp32" and "OpenVINO" in fp.runtime_choice
+
+
+class _PluginThatCannotCompile:
+    """openvino.Core whose CPU plugin refuses graphs with FakeQuantize nodes (int8), as the real one did for
+    a policy trained without its image (a constant input: "FakeQuantize on weights was not folded")."""
+
+    def __init__(self, real_core, refuse_all: bool = False):
+        self._core = real_core()
+        self._refuse_all = refuse_all
+
+    def compile_model(self, graph, *args, **kw):
+        ops = graph.get_ops() if hasattr(graph, "get_ops") else []
+        ours = len(args) > 1 and "PERFORMANCE_HINT" in args[1]      # the policy's compile, not NNCF's own
+        if ours and (self._refuse_all or any(op.get_type_name() == "FakeQuantize" for op in ops)):
+            raise RuntimeError("Exception from src/inference/src/cpp/core.cpp:117:\n[ConvolutionTransformation]")
+        return self._core.compile_model(graph, *args, **kw)
+
+    def __getattr__(self, name):
+        return getattr(self._core, name)
+
+
+@needs_ov
+def test_an_int8_graph_the_plugin_cannot_compile_falls_back_to_float(trained_ckpt, tmp_path, monkeypatch):
+    import openvino
+
+    ck = _own_copy(trained_ckpt, tmp_path)
+    real = openvino.Core
+    monkeypatch.setattr(openvino, "Core", lambda: _PluginThatCannotCompile(real))
+    agent = ACTAgent.from_checkpoint(ck, runtime="openvino", precision="int8")
+    assert agent.runtime == "openvino" and agent.precision in ("fp32", "bf16")
+    assert "could not compile" in agent.runtime_note and len(agent.runtime_note.splitlines()) == 1
+    again = ACTAgent.from_checkpoint(ck, runtime="openvino", precision="int8")      # the verdict is cached
+    assert again.precision == agent.precision
+    # nothing compiles: an explicit openvino is a one-line error; auto runs torch and says why
+    monkeypatch.setattr(openvino, "Core", lambda: _PluginThatCannotCompile(real, refuse_all=True))
+    with pytest.raises(RuntimeSetupError, match="could not compile"):
+        ACTAgent.from_checkpoint(ck, runtime="openvino", precision="fp32")
+    auto = ACTAgent.from_checkpoint(ck, runtime="auto", precision="auto")
+    assert auto.runtime == "torch" and "running on torch" in auto.runtime_note
+    assert auto.predict_chunk(*[x[0] for x in _heldout(auto)]).shape == (10, 1)

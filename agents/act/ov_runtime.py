@@ -212,10 +212,19 @@ class OpenVINOPolicy:
                 want = "bf16" if native_bf16 else "fp32"
         if graph is None:
             graph = self._graph("fp32")
-        self.precision = want
         #: the float precision of everything not quantised: bf16 only where the CPU has it natively
-        self.float_precision = "bf16" if (want == "bf16" or (want == "int8" and native_bf16)) else "fp32"
-        self.compiled = self._compile(graph, self.float_precision)
+        float_precision = "bf16" if (want == "bf16" or (want == "int8" and native_bf16)) else "fp32"
+        try:
+            self.compiled = self._compile(graph, float_precision)
+        except OpenVINOError as e:
+            if want != "int8":
+                raise
+            self.note = f"int8: {e}"
+            log.warning("%s; using %s", self.note, "bf16" if native_bf16 else "fp32")
+            want = float_precision = "bf16" if native_bf16 else "fp32"
+            self.compiled = self._compile(self._graph("fp32"), float_precision)
+        self.precision = want
+        self.float_precision = float_precision
         self._request = self.compiled.create_infer_request()
         self._state = np.zeros((1, self.state_dim), np.float32)
         # warm-up: the first inference allocates and picks kernels
@@ -348,7 +357,10 @@ class OpenVINOPolicy:
                     first = (str(e).strip().splitlines() or [type(e).__name__])[0]
                     raise OpenVINOError(f"NNCF could not quantise the model ({first[:160]})") from None
                 report = ConversionReport("int8", 0.0, recipe=recipe, calibration_frames=len(samples))
-                self._check(q, report)
+                try:
+                    self._check(q, report)
+                except OpenVINOError as e:          # e.g. the CPU plugin cannot compile this int8 graph
+                    report.ok, report.note = False, str(e)
                 if report.ok:
                     break
         finally:
@@ -383,7 +395,11 @@ class OpenVINOPolicy:
         core = self._ov.Core()
         cfg = {"PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1, "INFERENCE_NUM_THREADS": self.threads,
                "INFERENCE_PRECISION_HINT": "bf16" if float_precision == "bf16" else "f32"}
-        return core.compile_model(graph, "CPU", cfg)
+        try:
+            return core.compile_model(graph, "CPU", cfg)
+        except Exception as e:  # noqa: BLE001 - e.g. a low-precision transformation the plugin cannot apply
+            first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+            raise OpenVINOError(f"the OpenVINO CPU plugin could not compile the graph ({first[:160]})") from None
 
     def describe(self) -> str:
         extra = ""

@@ -255,9 +255,16 @@ class ACTAgent:
         #: what ``auto`` chose and why (the timed candidates), "" when nothing was left to choose
         self.runtime_choice = ""
         if self.runtime == "openvino":
-            self._start_openvino(ckpt_key or "model")
-            if runtime == "auto" or precision == "auto":
-                self._keep_fastest(runtime, precision, ckpt_key or "model")
+            try:
+                self._start_openvino(ckpt_key or "model")
+            except RuntimeSetupError as e:
+                if runtime != "auto" or precision == "int8":
+                    raise
+                self.runtime_note = f"{e}; running on torch"     # auto: torch runs what OpenVINO cannot
+                log.warning("%s", self.runtime_note)
+                self.runtime, self.precision = "torch", resolve_precision(precision, self.device)
+        if self.runtime == "openvino" and (runtime == "auto" or precision == "auto"):
+            self._keep_fastest(runtime, precision, ckpt_key or "model")
         if self.runtime == "torch" and compile:
             self._try_compile()
         #: wall-clock seconds of each act() call (preprocessing + forward + postprocessing)
