@@ -89,6 +89,11 @@ def nncf_available() -> bool:
     return importlib.util.find_spec("nncf") is not None
 
 
+def native_float(native_bf16: bool) -> str:
+    """The float precision a CPU runs fastest without losing range: bf16 where it has bf16 natively."""
+    return "bf16" if native_bf16 else "fp32"
+
+
 class _Graph(nn.Module):
     """What is exported: (frame, raw state) -> raw action chunk, zero latent."""
 
@@ -201,34 +206,31 @@ class OpenVINOPolicy:
         self.calibration_frames = calibration_frames
         self.report: ConversionReport | None = None
         self._lock = threading.Lock()
-        want = precision
-        graph = None
-        if want == "int8":
-            try:
-                graph = self._graph("int8")
-            except OpenVINOError as e:
-                self.note = str(e)
-                log.warning("%s; using %s", e, "bf16" if native_bf16 else "fp32")
-                want = "bf16" if native_bf16 else "fp32"
-        if graph is None:
-            graph = self._graph("fp32")
         #: the float precision of everything not quantised: bf16 only where the CPU has it natively
-        float_precision = "bf16" if (want == "bf16" or (want == "int8" and native_bf16)) else "fp32"
-        try:
-            self.compiled = self._compile(graph, float_precision)
-        except OpenVINOError as e:
-            if want != "int8":
-                raise
-            self.note = f"int8: {e}"
-            log.warning("%s; using %s", self.note, "bf16" if native_bf16 else "fp32")
-            want = float_precision = "bf16" if native_bf16 else "fp32"
-            self.compiled = self._compile(self._graph("fp32"), float_precision)
-        self.precision = want
-        self.float_precision = float_precision
+        self.float_precision = native_float(native_bf16) if precision == "int8" else precision
+        self.precision = precision
+        self.compiled = None
+        if precision == "int8":
+            try:
+                self.compiled = self._compile_int8()
+            except OpenVINOError as e:       # no int8 graph, or one the plugin cannot compile
+                self.note = str(e)
+                log.warning("%s; using %s", e, self.float_precision)
+                self.precision = self.float_precision
+        if self.compiled is None:
+            self.compiled = self._compile(self._graph("fp32"), self.float_precision)
         self._request = self.compiled.create_infer_request()
         self._state = np.zeros((1, self.state_dim), np.float32)
         # warm-up: the first inference allocates and picks kernels
         self.predict(np.zeros((*self.camera_hw, 3), np.uint8), np.zeros(self.state_dim, np.float32))
+
+    def _compile_int8(self) -> Any:
+        """The int8 graph compiled (its float parts in :attr:`float_precision`), or OpenVINOError."""
+        graph = self._graph("int8")
+        try:
+            return self._compile(graph, self.float_precision)
+        except OpenVINOError as e:
+            raise OpenVINOError(f"int8: {e}") from None
 
     # -- inputs ----------------------------------------------------------------------
     def _input_image(self, image: np.ndarray) -> np.ndarray:
@@ -376,7 +378,7 @@ class OpenVINOPolicy:
         if not len(images):
             report.note = "no held-out frames to check int8 against"
             return
-        compiled = self._compile(graph, "bf16" if self.native_bf16 else "fp32")
+        compiled = self._compile(graph, native_float(self.native_bf16))
         std = self.model.action_std.detach().abs().clamp(min=1e-12).numpy()
         worst = 0.0
         for im, s in zip(images, states):

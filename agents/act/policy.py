@@ -339,7 +339,7 @@ class ACTAgent:
         assert self._ov is not None
         candidates: list[tuple[str, Any, str]] = [(self._ov.describe(), self._ov, self._ov.precision)]
         if precision == "auto" and self._ov.precision == "int8":
-            float_prec = "bf16" if cpu_native_bf16() else "fp32"
+            float_prec = self._ov.float_precision           # the int8 graph's float twin
             try:
                 fp = self._make_openvino(key, float_prec)
                 candidates.append((fp.describe(), fp, fp.precision))
