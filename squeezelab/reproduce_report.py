@@ -8,6 +8,7 @@ it takes any object with the few attributes of :class:`StudyLike`.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from pathlib import Path
@@ -314,13 +315,31 @@ def _budget_section(studies: list[Any], figs: Path) -> str:
 
 def _kept_step(study: Any, policy: str, budget: int) -> str:
     """The training step of the checkpoint that an evaluation at ``budget`` loads (the best so far), or —."""
+    step = _checkpoint_meta(study, policy, budget).get("step")
+    return f"{int(step):,}" if step is not None else "—"
+
+
+def _checkpoint_meta(study: Any, policy: str, budget: int) -> dict[str, Any]:
+    """The metadata of the checkpoint an evaluation of ``policy`` at ``budget`` loads ({} if unreadable)."""
+    from squeezelab.agents.act.checkpoint import CheckpointError, resolve
+
+    try:
+        path = resolve(study.checkpoint(policy, budget))
+        stamp = path.stat().st_mtime_ns
+    except (CheckpointError, OSError):
+        return {}
+    return _meta_at(str(path), stamp)
+
+
+@functools.lru_cache(maxsize=64)
+def _meta_at(path: str, stamp: int) -> dict[str, Any]:
+    """One read of a checkpoint for its metadata (``stamp``: its mtime, so a rewritten file is read again)."""
     from squeezelab.agents.act.checkpoint import CheckpointError, load_checkpoint
 
     try:
-        step = load_checkpoint(study.checkpoint(policy, budget)).meta.get("step")
+        return dict(load_checkpoint(path).meta)
     except (CheckpointError, OSError):
-        return "—"
-    return f"{int(step):,}" if step is not None else "—"
+        return {}
 
 
 def _budget_figure(curve: list[tuple[int, float, float, float, float, float]], path: Path) -> bool:
@@ -594,9 +613,4 @@ def _val_l1(study: Any, stage: str, budget: int) -> str:
         return _fmt(rec.summary.get("best_val_l1"), ".3f")
     if stage != "train_pi" or budget not in study.budget_list():
         return "—"
-    from squeezelab.agents.act.checkpoint import CheckpointError, load_checkpoint
-
-    try:
-        return _fmt(load_checkpoint(study.checkpoint("pi", budget)).meta.get("best_val_l1"), ".3f")
-    except (CheckpointError, OSError):
-        return "—"
+    return _fmt(_checkpoint_meta(study, "pi", budget).get("best_val_l1"), ".3f")
