@@ -52,6 +52,7 @@ import numpy as np
 
 from squeezelab.agents.act._torch import F, nn, torch
 from squeezelab.agents.act.model import ACT
+from squeezelab.agents.act.runtime import native_float
 
 log = logging.getLogger(__name__)
 
@@ -87,11 +88,6 @@ def available() -> bool:
 
 def nncf_available() -> bool:
     return importlib.util.find_spec("nncf") is not None
-
-
-def native_float(native_bf16: bool) -> str:
-    """The float precision a CPU runs fastest without losing range: bf16 where it has bf16 natively."""
-    return "bf16" if native_bf16 else "fp32"
 
 
 class _Graph(nn.Module):
@@ -378,7 +374,7 @@ class OpenVINOPolicy:
         if not len(images):
             report.note = "no held-out frames to check int8 against"
             return
-        compiled = self._compile(graph, native_float(self.native_bf16))
+        compiled = self._compile(graph, self.float_precision)   # as the int8 graph will run
         std = self.model.action_std.detach().abs().clamp(min=1e-12).numpy()
         worst = 0.0
         for im, s in zip(images, states):

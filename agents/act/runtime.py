@@ -40,6 +40,11 @@ def cpu_native_bf16() -> bool:
     return False
 
 
+def native_float(native_bf16: bool) -> str:
+    """The float precision a CPU runs fastest without losing range: bf16 where it has bf16 natively."""
+    return "bf16" if native_bf16 else "fp32"
+
+
 def resolve_device(name: str) -> torch.device:
     name = name.lower()
     if name == "cuda" or name.startswith("cuda:"):
@@ -59,7 +64,7 @@ def resolve_precision(preference: str, device: torch.device) -> str:
         return preference
     if device.type == "cuda":
         return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
-    return "bf16" if cpu_native_bf16() else "fp32"
+    return native_float(cpu_native_bf16())
 
 
 def autocast(device: torch.device, precision: str) -> ContextManager:
