@@ -205,7 +205,31 @@ def _first_repeat(items: list[str]) -> str:
 
 
 class StudyError(ValueError):
-    """A study folder that cannot be continued (unreadable study.json); one line."""
+    """A study folder that cannot be continued (unreadable study.json), or a stage that failed; one line."""
+
+
+def stage_failure(stage: str, error: Exception, folder: Path) -> StudyError:
+    """The one line for a stage that raised ``error``.
+
+    squeezelab's own errors (``ValueError`` subclasses defined in squeezelab: a bad dataset, a
+    checkpoint that cannot be read, a device the machine lacks) already say what is wrong in a line
+    and get the stage's name in front. Anything else is a bug or an environment problem: its traceback
+    is written to ``folder/<stage>.error.txt`` and the line says where. Finished stages and a stopped
+    training's ``last.pt`` are kept either way, so the same command continues once it is fixed."""
+    if isinstance(error, ValueError) and type(error).__module__.startswith("squeezelab"):
+        return StudyError(f"{stage}: {error}")
+    import traceback
+    where = folder / f"{stage}.error.txt"
+    text = "".join(traceback.format_exception(type(error), error, error.__traceback__))
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        where.write_text(f"{utc_timestamp()} {stage}\n{text}", encoding="utf-8")
+        told = f"traceback in {where}"
+    except OSError as e:
+        told = f"its traceback could not be written to {where} ({e.strerror or e})"
+    first = (str(error).splitlines() or [""])[0][:300]
+    return StudyError(f"{stage} failed: {type(error).__name__}: {first} ({told}); finished stages are kept, "
+                      "run the same command to continue")
 
 
 @dataclass
@@ -441,7 +465,12 @@ class Study:
                     prog.update(overall, completed=base + weight * fraction)
 
                 t0 = time.perf_counter()
-                summary = self._stage_function(stage)(tick)
+                try:
+                    summary = self._stage_function(stage)(tick)
+                except StudyError:
+                    raise
+                except Exception as e:  # noqa: BLE001 - one line naming the stage, the traceback kept
+                    raise stage_failure(stage, e, self.out) from e
                 self.mark(stage, time.perf_counter() - t0, summary or {})
                 tick(1.0)
                 prog.update(task, visible=False)

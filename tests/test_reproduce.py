@@ -215,3 +215,38 @@ def test_reproduce_cli_refuses_in_one_line(tmp_path, capsys):
         code, out = run("--profile", "paper")
         assert code == 2 and "no CUDA GPU" in out and "--device cpu" in out
     assert not (tmp_path / "s" / "study.json").exists()
+
+
+def test_a_failing_stage_ends_in_one_line_naming_it(tmp_path, capsys, monkeypatch):
+    """A stage that raises ends `reproduce` with exit 1 and one line naming the stage; a bug's
+    traceback is kept in the study folder; squeezelab's own errors are passed on with the stage's name."""
+    from squeezelab.cli import main
+    from squeezelab.training.data import DatasetError
+
+    raised: dict[str, BaseException] = {}
+
+    def failing(self, stage):
+        def run(tick):
+            raise raised["error"]
+        return run
+
+    monkeypatch.setattr(Study, "_stage_function", failing)
+    out = tmp_path / "s"
+
+    def run_cli() -> tuple[int, str]:
+        code = main(["reproduce", "--profile", "quick", "--out", str(out)])
+        cap = capsys.readouterr()
+        return code, " ".join((cap.out + cap.err).split())
+
+    raised["error"] = KeyError("frame_index")
+    code, text = run_cli()
+    assert code == 1, text
+    assert "manual failed: KeyError: 'frame_index'" in text and "Traceback" not in text
+    log = (out / "manual.error.txt").read_text()
+    assert "Traceback" in log and "KeyError: 'frame_index'" in log and "in run" in log
+
+    raised["error"] = DatasetError("pi: no complete trial")
+    code, text = run_cli()
+    assert code == 1 and "manual: pi: no complete trial" in text and "failed:" not in text
+    assert not Study(tiny_cfg(), out, TINY_PLAN, seed=0, console=Console(file=open(tmp_path / "log", "w")),
+                     quiet=True).is_done("manual")
