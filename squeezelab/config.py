@@ -452,7 +452,9 @@ def with_bottle_preset(cfg: "Config", preset: str) -> "Config":
     """``cfg`` with its whole ``[sim.bottle]`` replaced by a preset (a shipped name or a path to a
     TOML file); everything else is kept.  Raises :class:`ConfigError` for an unknown or bad preset."""
     data = cfg.model_dump()
-    data["sim"]["bottle"] = {"preset": preset, **bottle_preset(preset)}
+    table = bottle_preset(preset)
+    _check_preset(table, f"bottle preset {preset!r}")
+    data["sim"]["bottle"] = {"preset": preset, **table}
     try:
         out = Config.model_validate(data)
     except ValidationError as e:
@@ -469,7 +471,17 @@ def _expand_preset(bottle: Any, relative_to: Path | None, source: str) -> Any:
         preset = bottle_preset(str(bottle["preset"]), relative_to)
     except ConfigError as e:
         raise ConfigError(f"{source}: {e}") from None
+    _check_preset(preset, f"{source}: bottle preset {bottle['preset']!r}")
     return deep_merge(preset, bottle)
+
+
+def _check_preset(table: dict[str, Any], source: str) -> None:
+    """A preset file's own table validated alone, so a bad key or value names the file and its key
+    (``diameter_mm``), not the ``sim.bottle`` key of the config it was loaded into."""
+    try:
+        BottleConfig.model_validate(table)
+    except ValidationError as e:
+        raise ConfigError(_format_error(e, source)) from None
 
 
 def deep_merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:

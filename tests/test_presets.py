@@ -56,6 +56,27 @@ def test_unknown_preset_is_one_line():
         load_config(None, sets=["sim.bottle.preset=nope"])
 
 
+def test_a_bad_preset_file_is_named_with_its_own_key(tmp_path):
+    """A wrong value or key inside a preset file names the file and the file's key, wherever the
+    preset is loaded from (a rig config, --set, or a generalisation's preset list)."""
+    from squeezelab.config import with_bottle_preset
+
+    neg = tmp_path / "neg.toml"
+    neg.write_text("diameter_mm = -3\n", encoding="utf-8")
+    nested = tmp_path / "nested.toml"
+    nested.write_text("[bottle]\ndiameter_mm = 60\n", encoding="utf-8")
+    rig = tmp_path / "rig.toml"
+    rig.write_text('[sim.bottle]\npreset = "nested.toml"\n', encoding="utf-8")
+    with pytest.raises(ConfigError) as e:
+        load_config(None, sets=[f"sim.bottle.preset={neg}"])
+    assert str(e.value) == f"command line: bottle preset {str(neg)!r}: diameter_mm: Input should be greater than 0 (got -3)"
+    with pytest.raises(ConfigError) as e:
+        load_config(rig)
+    assert str(e.value).endswith("bottle preset 'nested.toml': unknown key 'bottle'") and "rig.toml" in str(e.value)
+    with pytest.raises(ConfigError, match=r"bottle preset '.*neg.toml': diameter_mm: Input should be greater than 0"):
+        with_bottle_preset(load_config(None), str(neg))
+
+
 @pytest.mark.parametrize("name", PRESETS)
 def test_refill_check_finds_each_bottle_empty(name, tmp_path):
     # The current (paper) settings are enough for this: the check is the protocol's, not the tune's.
