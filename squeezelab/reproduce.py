@@ -47,6 +47,7 @@ import asyncio
 import hashlib
 import json
 import math
+import os
 import re
 import shutil
 import time
@@ -588,8 +589,13 @@ class Study:
         cfg = self.cfg.model_copy(deep=True)
         cfg.seed = self.stage_seed(3)                 # the same bottles for both policies and every budget
         a = cfg.agents.act
-        agent = ACTAgent.from_checkpoint(checkpoint or self.checkpoint(policy, budget), **agent_options(a),
-                                         device=self.device)
+        ckpt = checkpoint or self.checkpoint(policy, budget)
+        if checkpoint is None:
+            reused = self._reuse_eval(stage, policy, ckpt, out, cfg.seed)
+            if reused is not None:
+                tick(1.0)
+                return {**reused, "budget_steps": budget or self.main_steps}
+        agent = ACTAgent.from_checkpoint(ckpt, **agent_options(a), device=self.device)
         agent.check_rig(cfg)
         attrs = agent.episode_attrs()
         trials = self.plan.eval_trials
@@ -608,6 +614,43 @@ class Study:
             s["policy_step_p50_ms"] = round(lat["p50_ms"], 1)
             s["policy_step_p99_ms"] = round(lat["p99_ms"], 1)
         return s
+
+    def _reuse_eval(self, stage: str, policy: str, ckpt: Path, out: Path, seed: int) -> dict[str, Any] | None:
+        """The trials of a finished evaluation of the same weights, copied into ``out``, or None.
+
+        A budget whose validation L1 did not improve since a smaller budget keeps that budget's
+        checkpoint (or the main budget keeps a budget-curve one): the same weights on the same
+        draws (every evaluation of a study runs the same bottles) would only run the same trials
+        again. The source is an evaluation stage of the same policy that is done at the current
+        plan and config, whose dataset ran exactly this checkpoint (``checkpoint_id``), seed, trials
+        and bottles in one run, every trial file present. The summary says which stage they came from."""
+        from squeezelab.agents.act.checkpoint import CheckpointError, load_checkpoint, resolve
+
+        try:
+            wanted = load_checkpoint(resolve(ckpt)).checkpoint_id
+        except (CheckpointError, OSError):
+            return None                       # the evaluation itself says what is wrong
+        for other in self.stages:
+            if other == stage or _split_budget(other)[0] != f"eval_{policy}" or not self.is_done(other):
+                continue
+            src = self.folder(other)
+            try:
+                manifest = json.loads((src / "manifest.json").read_text(encoding="utf-8"))
+                runs, trials = manifest["runs"], manifest["trials"]
+                run = runs[0]
+                same = (len(runs) == 1 and run.get("checkpoint_id") == wanted and run.get("seed") == seed
+                        and run.get("trials") == self.plan.eval_trials
+                        and run.get("bottles") == self.plan.eval_bottles
+                        and all((src / t["file"]).is_file() for t in trials))
+            except (OSError, ValueError, KeyError, IndexError, TypeError):
+                continue
+            if not same:
+                continue
+            shutil.copytree(src, out, copy_function=_link_or_copy)
+            self.console.print(f"{stage}: its checkpoint is the one {other} ran (weights {wanted}); "
+                               f"reusing {other}'s {len(trials)} trials", highlight=False)
+            return {**self.records[other].summary, "reused_from": other}
+        return None
 
     def stage_eval_pi(self, tick: Callable[[float], None]) -> dict[str, Any]:
         return self._eval("eval_pi", "pi", None, tick)
@@ -642,6 +685,19 @@ class Study:
 
         path = write_report(self)
         return {"report": str(path)}
+
+
+def _link_or_copy(src: str, dst: str) -> str:
+    """``shutil.copytree``'s copy function: a finished trial file (never written again) as a hard
+    link where the filesystem allows; everything else (the manifest, which a dataset rewrites) a copy."""
+    if src.endswith(".hdf5"):
+        try:
+            os.link(src, dst)
+            return dst
+        except OSError:
+            pass
+    shutil.copy2(src, dst)
+    return dst
 
 
 def _split_budget(stage: str) -> tuple[str, int | None]:

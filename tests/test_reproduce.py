@@ -108,6 +108,30 @@ def test_seeds_and_a_budget_curve(tmp_path):
     assert next((out / "seed-0" / "eval_pi-b3").glob("episode_*.hdf5")).stat().st_mtime_ns == mtime
     assert (snapshot_dir(out / "seed-0" / "ckpt_teleop", 9) / "best.pt").exists()
 
+    # A budget that kept the same weights as a budget already evaluated reuses its trials: make the
+    # 9-step budget keep the 3-step checkpoint (as when validation stops improving) and evaluate again.
+    import shutil
+    st0 = again.studies[0]
+    b9 = snapshot_dir(out / "seed-0" / "ckpt_pi", 9) / "best.pt"
+    b9.unlink()
+    shutil.copy2(snapshot_dir(out / "seed-0" / "ckpt_pi", 3) / "best.pt", b9)
+    st0.records["eval_pi-b9"].done = False
+    st0.run(only=["eval_pi-b9"])
+    rec = json.loads((out / "seed-0" / "study.json").read_text())["stages"]
+    assert rec["eval_pi-b9"]["summary"]["reused_from"] == "eval_pi-b3"
+    assert rec["eval_pi-b9"]["summary"]["budget_steps"] == 9
+    assert rec["eval_pi-b9"]["summary"]["sigma_mean"] == rec["eval_pi-b3"]["summary"]["sigma_mean"]
+    src = sorted(p.name for p in (out / "seed-0" / "eval_pi-b3").glob("episode_*.hdf5"))
+    assert sorted(p.name for p in (out / "seed-0" / "eval_pi-b9").glob("episode_*.hdf5")) == src
+    assert (json.loads((out / "seed-0" / "eval_pi-b9" / "manifest.json").read_text())
+            == json.loads((out / "seed-0" / "eval_pi-b3" / "manifest.json").read_text()))
+    # The teleop budget reuses trials only when its weights are another teleop evaluation's.
+    ids = {b: load_checkpoint(st0.checkpoint("teleop", b)).checkpoint_id for b in (3, 6, 9)}
+    st0.records["eval_teleop-b9"].done = False
+    st0.run(only=["eval_teleop-b9"])
+    rec = json.loads((out / "seed-0" / "study.json").read_text())["stages"]
+    assert ("reused_from" in rec["eval_teleop-b9"]["summary"]) == (ids[9] in (ids[3], ids[6]))
+
 
 @pytest.mark.timeout(900)          # a toy study, a tuned preset and two ablation trainings: ~2 min on 2 idle cores
 def test_generalisation_and_ablation_sections(tmp_path):
