@@ -625,6 +625,7 @@ class Study:
         plan and config, whose dataset ran exactly this checkpoint (``checkpoint_id``), seed, trials
         and bottles in one run, every trial file present. The summary says which stage they came from."""
         from squeezelab.agents.act.checkpoint import CheckpointError, load_checkpoint, resolve
+        from squeezelab.episodes import EpisodeError, read_manifest
 
         try:
             wanted = load_checkpoint(resolve(ckpt)).checkpoint_id
@@ -635,15 +636,15 @@ class Study:
                 continue
             src = self.folder(other)
             try:
-                manifest = json.loads((src / "manifest.json").read_text(encoding="utf-8"))
-                runs, trials = manifest["runs"], manifest["trials"]
-                run = runs[0]
-                same = (len(runs) == 1 and run.get("checkpoint_id") == wanted and run.get("seed") == seed
-                        and run.get("trials") == self.plan.eval_trials
-                        and run.get("bottles") == self.plan.eval_bottles
-                        and all((src / t["file"]).is_file() for t in trials))
-            except (OSError, ValueError, KeyError, IndexError, TypeError):
+                manifest = read_manifest(src)
+            except EpisodeError:
                 continue
+            runs, trials = manifest["runs"], manifest["trials"]
+            run = runs[0] if len(runs) == 1 and isinstance(runs[0], dict) else {}
+            same = (bool(run) and run.get("checkpoint_id") == wanted and run.get("seed") == seed
+                    and run.get("trials") == self.plan.eval_trials and run.get("bottles") == self.plan.eval_bottles
+                    and all(isinstance(t, dict) and t.get("file") and (src / str(t["file"])).is_file()
+                            for t in trials))
             if not same:
                 continue
             shutil.copytree(src, out, copy_function=_link_or_copy)
@@ -690,7 +691,9 @@ class Study:
 def _link_or_copy(src: str, dst: str) -> str:
     """``shutil.copytree``'s copy function: a finished trial file (never written again) as a hard
     link where the filesystem allows; everything else (the manifest, which a dataset rewrites) a copy."""
-    if src.endswith(".hdf5"):
+    from squeezelab.episodes import EPISODE_GLOB
+
+    if Path(src).match(EPISODE_GLOB):
         try:
             os.link(src, dst)
             return dst
