@@ -12,7 +12,7 @@ from typing import Literal
 from pydantic import Field, field_validator, model_validator
 
 from squeezelab.registry import register_driver
-from squeezelab.settings import PositiveFloat, Strict
+from squeezelab.settings import Finite, Pair, StaleAfter, Strict, Timeout
 
 
 @register_driver("pressure", device="squeezelab.drivers.ble_bottle:BleBottle", probe="squeezelab.drivers.ble_bottle:probe")
@@ -24,16 +24,18 @@ class BleBottleConfig(Strict):
     name: str | None = Field(None, description="advertised name, used when no address is given")
     char_uuid: str = "0000c138-0000-1000-8000-00805f9b34fb"
     payload_format: str = Field("<ff", description="struct format: pressure, temperature")
-    pressure_scale: PositiveFloat = Field(100.0, description="payload unit to Pa (mbar -> Pa = 100)")
-    scan_timeout_s: PositiveFloat = 10.0
-    connect_timeout_s: PositiveFloat = 20.0
-    reconnect_min_s: PositiveFloat = 0.5
-    reconnect_max_s: PositiveFloat = 10.0
-    first_sample_timeout_s: PositiveFloat = Field(5.0, description="connected, but no notification: give up")
-    silent_reconnect_s: PositiveFloat = Field(3.0, description="no notification for this long: reconnect")
-    plausible_pa: tuple[float, float] = Field(
-        (1_000.0, 1_500_000.0), description="readings outside [low, high] Pa are dropped (MS5803-14BA: 0-14 bar)")
-    stale_after_s: PositiveFloat = 0.25
+    pressure_scale: Finite(gt=0, le=1e6) = Field(
+        100.0, description="payload unit to Pa (mbar -> Pa = 100; MPa -> Pa = 1e6, the largest unit a sensor sends)")
+    scan_timeout_s: Timeout = 10.0
+    connect_timeout_s: Timeout = 20.0
+    reconnect_min_s: Timeout = 0.5
+    reconnect_max_s: Timeout = 10.0
+    first_sample_timeout_s: Timeout = Field(5.0, description="connected, but no notification: give up")
+    silent_reconnect_s: Timeout = Field(3.0, description="no notification for this long: reconnect")
+    plausible_pa: Pair(ge=0, le=100e6) = Field(
+        (1_000.0, 1_500_000.0), description="readings outside [low, high] Pa are dropped (MS5803-14BA: 0-14 bar; "
+                                            "absolute pressure: 0 (vacuum) to 100 MPa)")
+    stale_after_s: StaleAfter = 0.25
 
     @field_validator("payload_format")
     @classmethod

@@ -12,7 +12,7 @@ from typing import ClassVar, Literal
 from pydantic import Field, model_validator
 
 from squeezelab.registry import register_driver
-from squeezelab.settings import PositiveFloat, Strict
+from squeezelab.settings import Finite, StaleAfter, Strict
 
 
 @register_driver("trigger", device="squeezelab.drivers.gello_trigger:GelloTrigger",
@@ -25,11 +25,13 @@ class GelloTriggerConfig(Strict):
     port: str = "/dev/ttyUSB2"
     baud: Literal[9600, 57600, 115200, 1000000, 2000000, 3000000, 4000000] = 57600
     servo_id: int = Field(7, ge=0, le=252)
-    open_deg: float = Field(20.0, allow_inf_nan=False, description="Present Position (deg) with the trigger released")
-    closed_deg: float = Field(-22.0, allow_inf_nan=False, description="Present Position (deg) fully squeezed")
-    poll_hz: PositiveFloat = Field(200.0, description="Present Position reads per second (reader thread)")
-    retry_backoff_s: PositiveFloat = Field(0.1, description="pause after a failed read before the next try")
-    stale_after_s: PositiveFloat = 0.25
+    # Present Position in extended-position mode counts turns: three either way is more than a trigger travels.
+    open_deg: Finite(ge=-1080, le=1080) = Field(20.0, description="Present Position (deg) with the trigger released")
+    closed_deg: Finite(ge=-1080, le=1080) = Field(-22.0, description="Present Position (deg) fully squeezed")
+    poll_hz: Finite(gt=0, le=1000) = Field(
+        200.0, description="Present Position reads per second (reader thread; a Dynamixel answers up to ~1 kHz)")
+    retry_backoff_s: Finite(gt=0, le=60) = Field(0.1, description="pause after a failed read before the next try")
+    stale_after_s: StaleAfter = 0.25
 
     @model_validator(mode="after")
     def _distinct_angles(self) -> "GelloTriggerConfig":

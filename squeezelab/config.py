@@ -34,7 +34,9 @@ from pydantic import Field, PrivateAttr, ValidationError, create_model, field_va
 
 from squeezelab import registry
 from squeezelab.registry import KINDS, DriverSpec
-from squeezelab.settings import ConfigError, Fraction, NonNegFloat, PositiveFloat, Strict
+from squeezelab.settings import (
+    ConfigError, Finite, Fraction, Pair, Strict, describe_value, range_at,
+)
 from squeezelab.sim.params import (
     BottleConfig, DeviceModelsConfig, HandModelConfig, LiquidConfig, OperatorModelConfig, SimConfig,
 )
@@ -44,13 +46,16 @@ __all__ = [
     "ACTConfig", "AgentsConfig", "BottleConfig", "Config", "ConfigError", "ConstantConfig", "DeviceModelsConfig",
     "EpisodesConfig", "HandModelConfig", "LiquidConfig", "ManualConfig", "OperatorModelConfig", "PIConfig",
     "ProtocolConfig", "RigConfig", "SafetyConfig", "SimConfig", "Strict", "TeleopConfig", "bottle_presets",
-    "config_from_json", "default_rig_path", "load_config", "preset_label", "shipped_rig", "with_bottle_preset",
+    "config_from_json", "default_rig_path", "format_validation_error", "load_config", "preset_label", "shipped_rig", "with_bottle_preset",
 ]
 
 #: A loose grasp this much wider than the bottle no longer touches it (the simulator's
 #: ``BottleWorld.held``); one this much narrower squeezes it before the trial starts.
 GRASP_MAX_GAP_MM = 3.0
 GRASP_MAX_PRESS_MM = 2.0
+#: The largest seed: it is stored as a signed 64-bit integer (the trial files' attributes, torch's
+#: generator); numpy refuses a negative one.
+SEED_MAX = 2**63 - 1
 
 
 # ---------------------------------------------------------------------------
@@ -136,27 +141,45 @@ RigConfig = create_model(  # type: ignore[call-overload]
 # ---------------------------------------------------------------------------
 
 
+#: The widest opening any setting may name (mm): wider than any parallel gripper that holds a
+#: squeeze bottle (the EGK 40 opens 83 mm); a bottle wider than this is not squeezed by one.
+MAX_OPENING_MM = 1000.0
+#: Pressures relative to P_rest (Pa): one bar either way is beyond what a squeeze bottle's walls
+#: hold (and the vacuum below), yet inside the MS5803-14BA's 14 bar.
+MAX_RELATIVE_PA = 100_000.0
+#: One day (s): the longest a trial, a wait or a timeout could sensibly last.
+DAY_S = 86_400.0
+
+
 class ProtocolConfig(Strict):
-    rate_hz: PositiveFloat = 15.0
-    squeeze_speed_mm_s: PositiveFloat = 5.0
-    s_max_g: PositiveFloat = 25.0
-    max_duration_s: PositiveFloat = 60.0
+    rate_hz: Finite(ge=1, le=1000) = Field(
+        15.0, description="control loop rate (Hz); 1 Hz cannot regulate a squeeze, above 1 kHz outruns every "
+                          "sensor of the rig (the pressure streams at 50 Hz) and the trial writer")
+    squeeze_speed_mm_s: Finite(gt=0, le=200) = Field(
+        5.0, description="closing speed to P_init (mm/s); 200 mm/s is faster than any small electric gripper")
+    s_max_g: Finite(gt=0, le=10_000) = Field(
+        25.0, description="the trial ends at this scale weight (g); 10 kg is beyond a lab scale for drops")
+    max_duration_s: Finite(gt=0, le=DAY_S) = Field(60.0, description="longest trial (s); at most a day")
     p_init: Literal["random", "rest"] = Field(
         "random", description="random: uniform in p_init_window_pa around P_rest; rest: start from P_rest"
     )
-    p_init_window_pa: tuple[float, float] = (-2500.0, 2500.0)
-    grasp_width_mm: PositiveFloat | None = Field(
+    p_init_window_pa: Pair(ge=-MAX_RELATIVE_PA, le=MAX_RELATIVE_PA) = Field(
+        (-2500.0, 2500.0), description="[low, high] Pa around P_rest; at most 1 bar either way")
+    grasp_width_mm: Finite(gt=0, le=MAX_OPENING_MM) | None = Field(
         None, description="opening of the loose grasp; unset: the bottle's diameter + grasp_clearance_mm "
-                          "(read it as Config.grasp_width_mm)")
-    grasp_clearance_mm: Annotated[float, Field(ge=0, le=GRASP_MAX_GAP_MM, allow_inf_nan=False)] = Field(
-        0.5, description="the loose grasp is this much wider than the bottle")
-    open_width_mm: PositiveFloat = Field(80.0, description="open, to take or leave the bottle")
-    settle_s: NonNegFloat = Field(3.0, description="wait after inverting before reading P_rest")
-    average_s: PositiveFloat = Field(0.5, description="averaging window for P_rest and P_upright")
-    equalise_s: NonNegFloat = Field(1.5, description="upright wait for the air to equalise")
-    empty_threshold_pa: PositiveFloat = Field(100.0, description="inverted - upright below this: empty")
+                          "(read it as Config.grasp_width_mm); checked against the bottle")
+    grasp_clearance_mm: Finite(ge=0, le=GRASP_MAX_GAP_MM) = Field(
+        0.5, description="the loose grasp is this much wider than the bottle (wider no longer touches it)")
+    open_width_mm: Finite(gt=0, le=MAX_OPENING_MM) = Field(
+        80.0, description="open, to take or leave the bottle; wider than the grasp")
+    settle_s: Finite(ge=0, le=3600) = Field(3.0, description="wait after inverting before reading P_rest (s)")
+    average_s: Finite(gt=0, le=600) = Field(0.5, description="averaging window for P_rest and P_upright (s)")
+    equalise_s: Finite(ge=0, le=3600) = Field(1.5, description="upright wait for the air to equalise (s)")
+    empty_threshold_pa: Finite(gt=0, le=MAX_RELATIVE_PA) = Field(
+        100.0, description="inverted - upright below this: empty (Pa)")
     record_squeeze: bool = Field(True, description="record the squeeze to P_init (negative /time)")
-    fault_wait_s: PositiveFloat = Field(600.0, description="after a fault, wait this long for the sensors, then end the run")
+    fault_wait_s: Finite(gt=0, le=DAY_S) = Field(
+        600.0, description="after a fault, wait this long for the sensors, then end the run (s; at most a day)")
 
     @field_validator("p_init_window_pa")
     @classmethod
@@ -169,23 +192,37 @@ class ProtocolConfig(Strict):
 class SafetyConfig(Strict):
     """Limits that hold whatever the agent says (enforced in the gripper layer)."""
 
-    w_min_mm: PositiveFloat = Field(20.0, description="minimum opening W_min; also a stop condition")
-    max_step_mm: PositiveFloat = Field(0.6, description="largest move per control cycle")
-    max_speed_mm_s: PositiveFloat = 20.0
+    w_min_mm: Finite(gt=0, le=MAX_OPENING_MM) = Field(
+        20.0, description="minimum opening W_min; also a stop condition (narrower than the grasp)")
+    max_step_mm: Finite(gt=0, le=100) = Field(
+        0.6, description="largest move per control cycle (mm); 100 mm is more than a gripper's stroke")
+    max_speed_mm_s: Finite(gt=0, le=1000) = Field(
+        20.0, description="largest gripper speed (mm/s); 1 m/s is beyond any gripper")
 
 
 class PIConfig(Strict):
     """u[k] = Kp e[k] + I[k],  I[k] = alpha I[k-1] + Ki Ts e[k],  e = P - setpoint (Pa),
     u = change of opening (mm): positive opens."""
 
-    kp_mm_pa: float = 4.0e-4
-    ki_mm_pa_s: float = 2.0e-3
-    alpha: Fraction = 0.95
-    setpoint_offset_pa: float = 1200.0
+    # The signs are the loop's: a negative gain closes when the pressure is too high (the trial runs
+    # away or stalls).  The upper ends are far above any tuned gain (4e-4 mm/Pa): 0.1 mm/Pa moves the
+    # gripper 2 mm on the sensor's 20 Pa noise, already beyond safety.max_step_mm.
+    kp_mm_pa: Finite(ge=0, le=0.1) = Field(4.0e-4, description="proportional gain (mm/Pa), >= 0")
+    ki_mm_pa_s: Finite(ge=0, le=1) = Field(2.0e-3, description="integral gain (mm/(Pa s)), >= 0")
+    alpha: Fraction = Field(0.95, description="integral back-off per step (1: none)")
+    setpoint_offset_pa: Finite(gt=0, le=MAX_RELATIVE_PA) = Field(
+        1200.0, description="setpoint above P_rest (Pa); at P_rest or below nothing flows")
+
+    @model_validator(mode="after")
+    def _some_gain(self) -> "PIConfig":
+        if self.kp_mm_pa == 0 and self.ki_mm_pa_s == 0:
+            raise ValueError("agents.pi: kp_mm_pa and ki_mm_pa_s are both 0: the controller would never move")
+        return self
 
 
 class ConstantConfig(Strict):
-    speed_mm_s: float = Field(0.6, description="closing speed, mm/s")
+    speed_mm_s: Finite(gt=0, le=200) = Field(
+        0.6, description="closing speed, mm/s (0 never squeezes, negative opens; 200 mm/s: faster than any gripper)")
     p_init: Literal["random", "rest"] = Field("rest", description="constant squeezing starts from rest")
 
 
@@ -203,48 +240,56 @@ class ACTConfig(Strict):
     """
 
     # observation and action
+    # The sizes' upper ends are far above what fits a GPU's memory, yet stop a typo (1e9 layers)
+    # before a run allocates: 16k wide, 256 heads, 64 layers, images of 4096 px a side.
     chunk_size: int = Field(10, ge=1, le=1000, description="actions predicted per forward pass")
-    image_size: tuple[int, int] | None = Field(
-        None, description="model input [height, width]; None: the camera's own size (no resizing)")
+    image_size: tuple[Annotated[int, Field(ge=16, le=4096)], Annotated[int, Field(ge=16, le=4096)]] | None = Field(
+        None, description="model input [height, width], each 16..4096 px; None: the camera's own size (no resizing)")
     # architecture
-    dim_model: int = Field(512, ge=8)
-    n_heads: int = Field(8, ge=1)
-    dim_feedforward: int = Field(3200, ge=1)
-    n_encoder_layers: int = Field(4, ge=1)
-    n_decoder_layers: int = Field(1, ge=1, description="1 as LeRobot: the original's 7 were never used (act#25)")
-    n_vae_encoder_layers: int = Field(4, ge=1)
-    latent_dim: int = Field(32, ge=1)
+    dim_model: int = Field(512, ge=8, le=16384)
+    n_heads: int = Field(8, ge=1, le=256)
+    dim_feedforward: int = Field(3200, ge=1, le=65536)
+    n_encoder_layers: int = Field(4, ge=1, le=64)
+    n_decoder_layers: int = Field(1, ge=1, le=64, description="1 as LeRobot: the original's 7 were never used (act#25)")
+    n_vae_encoder_layers: int = Field(4, ge=1, le=64)
+    latent_dim: int = Field(32, ge=1, le=4096)
     use_vae: bool = True
     drop_inputs: tuple[Literal["image", "tactile", "opening"], ...] = Field(
         (), description="input ablation: inputs the policy never sees (zeroed after normalisation, in training "
                         "and inference), e.g. [\"image\"]")
-    dropout: Fraction = 0.1
+    dropout: Finite(ge=0, lt=1) = Field(0.1, description="dropout rate; 1 would drop every activation")
     pre_norm: bool = False
     # loss and optimiser
-    kl_weight: NonNegFloat = 10.0
-    lr: PositiveFloat = 1e-5
-    lr_backbone: NonNegFloat = Field(1e-5, description="0 freezes the backbone")
-    weight_decay: NonNegFloat = 1e-4
-    grad_clip_norm: NonNegFloat = Field(10.0, description="max gradient norm; 0 = no clipping")
-    # training schedule
-    steps: int = Field(2500, ge=1, description="optimiser steps (sized for ~32 min on 2 CPU cores at 72x96)")
-    batch_size: int = Field(8, ge=1)
-    val_fraction: Fraction = Field(0.2, description="share of trials held out for validation")
-    val_every: int = Field(250, ge=1, description="steps between validations (and best.pt)")
-    val_batches: int = Field(8, ge=1, description="batches per validation (fixed samples)")
-    save_every: int = Field(500, ge=1, description="steps between last.pt saves")
-    seed: int = 0
-    std_floor: PositiveFloat = Field(1e-2, description="lower bound of the normalisation std (as ACT)")
+    # An AdamW learning rate above 1 (or a weight decay above 10) diverges in the first step.
+    kl_weight: Finite(ge=0, le=1e6) = 10.0
+    lr: Finite(gt=0, le=1) = 1e-5
+    lr_backbone: Finite(ge=0, le=1) = Field(1e-5, description="0 freezes the backbone")
+    weight_decay: Finite(ge=0, le=10) = 1e-4
+    grad_clip_norm: Finite(ge=0, le=1e6) = Field(10.0, description="max gradient norm; 0 = no clipping")
+    # training schedule (1e8 steps is years on any machine)
+    steps: int = Field(2500, ge=1, le=100_000_000,
+                       description="optimiser steps (sized for ~32 min on 2 CPU cores at 72x96)")
+    batch_size: int = Field(8, ge=1, le=65536)
+    val_fraction: Finite(ge=0, lt=1) = Field(
+        0.2, description="share of trials held out for validation (below 1: some must train)")
+    val_every: int = Field(250, ge=1, le=100_000_000, description="steps between validations (and best.pt)")
+    val_batches: int = Field(8, ge=1, le=1_000_000, description="batches per validation (fixed samples)")
+    save_every: int = Field(500, ge=1, le=100_000_000, description="steps between last.pt saves")
+    seed: int = Field(0, ge=0, le=SEED_MAX, description="0..2^63-1: numpy refuses a negative seed; files keep it as int64")
+    std_floor: Finite(gt=0, le=1e6) = Field(1e-2, description="lower bound of the normalisation std (as ACT)")
     precision: Literal["auto", "fp32", "bf16"] = Field(
         "auto", description="auto: bf16 autocast where the hardware has native bf16, else fp32")
     calibrate_backbone: bool = Field(
         True, description="without pretrained weights: set the frozen batch norms from training images")
-    cache_images_mb: NonNegFloat = Field(
-        4096.0, description="hold the training images in memory up to this size, else read per sample")
+    cache_images_mb: Finite(ge=0, le=16_777_216) = Field(
+        4096.0, description="hold the training images in memory up to this size (MB; at most 16 TB), "
+                            "else read per sample")
     # inference
-    temporal_ensemble_coeff: float | None = Field(
-        None, description="None: first action of each chunk (the paper); else exp(-coeff*i) ensembling")
-    threads: int | None = Field(None, ge=1, description="inference threads (torch or OpenVINO); None: all cores")
+    temporal_ensemble_coeff: Finite(ge=-10, le=10) | None = Field(
+        None, description="None: first action of each chunk (the paper); else exp(-coeff*i) ensembling "
+                          "(ACT: 0.01; |coeff| 10 already weighs one action alone)")
+    threads: int | None = Field(None, ge=1, le=4096,
+                                description="inference threads (torch or OpenVINO); None: all cores")
     compile: bool = Field(False, description="torch.compile the inference model (falls back if it fails)")
     runtime: Literal["auto", "torch", "openvino"] = Field(
         "auto", description="auto: on a CPU with the [openvino] extra, the fastest of OpenVINO and torch, "
@@ -260,8 +305,6 @@ class ACTConfig(Strict):
             raise ValueError(f"dim_model {self.dim_model} must be a multiple of n_heads {self.n_heads}")
         if self.dim_model % 4:
             raise ValueError("dim_model must be a multiple of 4 (2-D sine position embedding)")
-        if self.image_size is not None and not all(16 <= v <= 4096 for v in self.image_size):
-            raise ValueError("image_size must be [height, width], each 16..4096 pixels")
         return self
 
     @classmethod
@@ -288,10 +331,17 @@ class TeleopConfig(Strict):
 class ManualConfig(Strict):
     """Manual trials: people squeeze the instrumented bottle by hand (protocols/manual.py)."""
 
-    trial_s: PositiveFloat = Field(10.0, description="length of one manual trial (s)")
-    people: int = Field(5, ge=1, description="people, each with a full bottle, when --people is not given")
-    poll_s: Annotated[float, Field(gt=0, le=0.5)] = Field(
+    trial_s: Finite(gt=0, le=3600) = Field(10.0, description="length of one manual trial (s; at most an hour)")
+    people: int = Field(5, ge=1, le=1000, description="people, each with a full bottle, when --people is not given")
+    poll_s: Finite(gt=0, le=0.5) = Field(
         0.05, description="how often the recorder collects the bottle's notifications (s)")
+
+    @model_validator(mode="after")
+    def _poll_inside_trial(self) -> "ManualConfig":
+        if self.poll_s >= self.trial_s:
+            raise ValueError(f"agents.manual.poll_s ({self.poll_s:g} s) must be shorter than trial_s "
+                             f"({self.trial_s:g} s)")
+        return self
 
 
 class AgentsConfig(Strict):
@@ -304,13 +354,14 @@ class AgentsConfig(Strict):
 
 class EpisodesConfig(Strict):
     image_compression: Literal["none", "lzf", "gzip"] = "lzf"
-    flush_every: int = Field(150, ge=1, description="control steps buffered before a write (150 = 10 s)")
-    flush_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)] = Field(
+    flush_every: int = Field(150, ge=1, le=1_000_000,
+                             description="control steps buffered before a write (150 = 10 s; 1e6: a day at 15 Hz)")
+    flush_s: Finite(gt=0, le=60) = Field(
         1.0, description="... or this many seconds of wall time, whichever comes first: what a killed run can lose")
 
 
 class Config(Strict):
-    seed: int = 0
+    seed: int = Field(0, ge=0, le=SEED_MAX, description="0..2^63-1: numpy refuses a negative seed; files keep it as int64")
     rig: RigConfig = Field(default_factory=RigConfig)  # type: ignore[valid-type]
     sim: SimConfig = Field(default_factory=SimConfig)
     protocol: ProtocolConfig = Field(default_factory=ProtocolConfig)
@@ -361,6 +412,15 @@ class Config(Strict):
         if self.protocol.open_width_mm <= w:
             raise ValueError(f"protocol.open_width_mm ({self.protocol.open_width_mm:g} mm) must be wider than the "
                              f"grasp ({w:g} mm, for the {d:g} mm bottle)")
+        if registry.spec_of(self.rig.gripper).simulated:
+            # The simulated gripper's stroke is known here (a real one's only once it is connected).
+            g = self.sim.devices.gripper
+            if self.protocol.open_width_mm > g.max_width_mm:
+                raise ValueError(f"protocol.open_width_mm ({self.protocol.open_width_mm:g} mm) is wider than the "
+                                 f"simulated gripper opens (sim.devices.gripper.max_width_mm = {g.max_width_mm:g} mm)")
+            if self.safety.w_min_mm < g.min_width_mm:
+                raise ValueError(f"safety.w_min_mm ({self.safety.w_min_mm:g} mm) is narrower than the simulated "
+                                 f"gripper closes (sim.devices.gripper.min_width_mm = {g.min_width_mm:g} mm)")
         return self
 
     def require_settings(self, kinds: Iterable[str] | None = None) -> None:
@@ -481,7 +541,7 @@ def _check_preset(table: dict[str, Any], source: str) -> None:
     try:
         BottleConfig.model_validate(table)
     except ValidationError as e:
-        raise ConfigError(_format_error(e, source)) from None
+        raise ConfigError(_format_error(e, source, BottleConfig)) from None
 
 
 def deep_merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
@@ -525,9 +585,24 @@ MOVED = {
 }
 
 
-def _format_error(err: ValidationError, source: str) -> str:
+#: pydantic's errors of a number outside its range (or not finite): told with the whole range.
+_RANGE_ERRORS = {"greater_than", "greater_than_equal", "less_than", "less_than_equal", "finite_number"}
+
+
+def format_validation_error(err: ValidationError, source: str, model: type | None = None,
+                            prefix: str = "") -> str:
+    """One line for a pydantic error of ``model`` (default :class:`Config`): ``SOURCE: KEY ...``,
+    the key shown under ``prefix`` (``agents.act`` for an :class:`ACTConfig` validated alone).
+
+    A number out of its range or not finite names the key, the value and the whole range:
+    ``command line: protocol.rate_hz = 1e+09 is out of range: allowed 1 <= x <= 1000``."""
+    return _format_error(err, source, model, prefix)
+
+
+def _format_error(err: ValidationError, source: str, model: type | None = None, prefix: str = "") -> str:
     first = err.errors()[0]
-    loc_parts = [str(p) for p in first["loc"]]
+    loc_parts = ([prefix] if prefix else []) + [str(p) for p in first["loc"]]
+    allowed = range_at(model or Config, tuple(first["loc"])) if first["type"] in _RANGE_ERRORS else None
     # rig.<kind>.<driver tag>.key: the tag is pydantic's name for the union member, not a key
     if len(loc_parts) > 2 and loc_parts[0] == "rig" and loc_parts[1] in KINDS \
             and loc_parts[2] in registry.drivers(loc_parts[1]):
@@ -538,12 +613,16 @@ def _format_error(err: ValidationError, source: str) -> str:
     elif first["type"] == "union_tag_invalid":
         ctx = first.get("ctx", {})
         msg = f"{loc}: unknown driver {ctx.get('tag')!r} (expected one of {ctx.get('expected_tags')})"
+    elif allowed is not None and loc:
+        got = describe_value(first.get("input"))
+        what = "is not a finite number" if first["type"] == "finite_number" else "is out of range"
+        msg = f"{loc} = {got} {what}: allowed {allowed}"
     elif not loc:
         msg = str(first["msg"]).removeprefix("Value error, ")
     else:
         got = first.get("input")
         shown = "" if isinstance(got, dict) else f" (got {got!r})"
-        msg = f"{loc}: {first['msg']}{shown}"
+        msg = f"{loc}: {str(first['msg']).removeprefix('Value error, ')}{shown}"
     more = len(err.errors()) - 1
     return f"{source}: {msg}" + (f" [and {more} more]" if more else "")
 

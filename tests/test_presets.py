@@ -69,11 +69,11 @@ def test_a_bad_preset_file_is_named_with_its_own_key(tmp_path):
     rig.write_text('[sim.bottle]\npreset = "nested.toml"\n', encoding="utf-8")
     with pytest.raises(ConfigError) as e:
         load_config(None, sets=[f"sim.bottle.preset={neg}"])
-    assert str(e.value) == f"command line: bottle preset {str(neg)!r}: diameter_mm: Input should be greater than 0 (got -3)"
+    assert str(e.value) == f"command line: bottle preset {str(neg)!r}: diameter_mm = -3 is out of range: allowed 0 < x <= 500"
     with pytest.raises(ConfigError) as e:
         load_config(rig)
     assert str(e.value).endswith("bottle preset 'nested.toml': unknown key 'bottle'") and "rig.toml" in str(e.value)
-    with pytest.raises(ConfigError, match=r"bottle preset '.*neg.toml': diameter_mm: Input should be greater than 0"):
+    with pytest.raises(ConfigError, match=r"bottle preset '.*neg.toml': diameter_mm = -3 is out of range: allowed 0 < x <= 500"):
         with_bottle_preset(load_config(None), str(neg))
 
 

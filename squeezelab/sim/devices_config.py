@@ -11,12 +11,12 @@ squeezes the bottle in the manual trials.
 
 from __future__ import annotations
 
-from typing import Annotated, ClassVar, Literal
+from typing import ClassVar, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from squeezelab.registry import register_driver
-from squeezelab.settings import PositiveFloat, Strict
+from squeezelab.settings import Finite, StaleAfter, Strict
 
 
 @register_driver("pressure", device="squeezelab.sim.devices:SimPressure", simulated=True, default=True)
@@ -24,7 +24,7 @@ class SimPressureConfig(Strict):
     """The simulated bottle's MS5803 on BLE (its noise and timing: ``[sim.devices.pressure]``)."""
 
     driver: Literal["sim"] = "sim"
-    stale_after_s: PositiveFloat = 0.25
+    stale_after_s: StaleAfter = 0.25
 
 
 @register_driver("scale", device="squeezelab.sim.devices:SimScale", simulated=True, default=True)
@@ -32,7 +32,7 @@ class SimScaleConfig(Strict):
     """The simulated Kern scale (``[sim.devices.scale]``)."""
 
     driver: Literal["sim"] = "sim"
-    stale_after_s: PositiveFloat = 1.5
+    stale_after_s: StaleAfter = 1.5
 
 
 @register_driver("tactile", device="squeezelab.sim.devices:SimTactile", simulated=True, default=True)
@@ -40,7 +40,7 @@ class SimTactileConfig(Strict):
     """The simulated 2x2 magnetic fingertip (``[sim.devices.tactile]``)."""
 
     driver: Literal["sim"] = "sim"
-    stale_after_s: PositiveFloat = 0.25
+    stale_after_s: StaleAfter = 0.25
 
 
 @register_driver("camera", device="squeezelab.sim.devices:SimCamera", simulated=True, default=True)
@@ -50,8 +50,8 @@ class SimCameraConfig(Strict):
     driver: Literal["sim"] = "sim"
     height: int = Field(72, ge=16, le=1080)
     width: int = Field(96, ge=16, le=1920)
-    fps: PositiveFloat = 30.0
-    stale_after_s: PositiveFloat = 0.25
+    fps: Finite(gt=0, le=1000) = Field(30.0, description="frames per second; 1000 is a high-speed camera")
+    stale_after_s: StaleAfter = 0.25
 
 
 @register_driver("camera", device=None)
@@ -66,7 +66,7 @@ class SimGripperConfig(Strict):
     """The simulated Schunk EGK 40 (``[sim.devices.gripper]``)."""
 
     driver: Literal["sim"] = "sim"
-    stale_after_s: PositiveFloat = 0.25
+    stale_after_s: StaleAfter = 0.25
 
 
 @register_driver("arm", device="squeezelab.sim.devices:SimArm", simulated=True, default=True)
@@ -87,8 +87,8 @@ class SimTriggerConfig(Strict):
 
     driver: Literal["sim"] = "sim"
     WHO: ClassVar[str] = "nobody"  # who squeezes it (the episodes' `operator` attribute)
-    rate_hz: PositiveFloat = Field(100.0, description="readings per second")
-    stale_after_s: PositiveFloat = 0.25
+    rate_hz: Finite(gt=0, le=1000) = Field(100.0, description="readings per second (a Dynamixel: up to ~1 kHz)")
+    stale_after_s: StaleAfter = 0.25
 
 
 @register_driver("trigger", device="squeezelab.sim.operator:OperatorTrigger", simulated=True, default=True)
@@ -97,8 +97,9 @@ class SimOperatorTriggerConfig(Strict):
 
     driver: Literal["sim-operator"] = "sim-operator"
     WHO: ClassVar[str] = "model"  # who squeezes it (the episodes' `operator` attribute)
-    rate_hz: PositiveFloat = Field(100.0, description="readings per second (the model is sampled at this rate)")
-    stale_after_s: PositiveFloat = 0.25
+    rate_hz: Finite(gt=0, le=1000) = Field(
+        100.0, description="readings per second (the model is sampled at this rate; a Dynamixel: up to ~1 kHz)")
+    stale_after_s: StaleAfter = 0.25
 
 
 @register_driver("trigger", device="squeezelab.sim.keyboard:KeyboardTrigger", probe="squeezelab.sim.keyboard:probe",
@@ -108,12 +109,18 @@ class KeyboardTriggerConfig(Strict):
 
     driver: Literal["keyboard"] = "keyboard"
     WHO: ClassVar[str] = "keyboard"  # who squeezes it (the episodes' `operator` attribute)
-    step: Annotated[float, Field(gt=0, le=0.5)] = Field(
+    step: Finite(gt=0, le=0.5) = Field(
         0.005, description="trigger change per press of up/down or k/j")
-    big_step: Annotated[float, Field(gt=0, le=1)] = Field(
+    big_step: Finite(gt=0, le=1) = Field(
         0.05, description="trigger change per press of page up/down or K/J")
-    rate_hz: PositiveFloat = Field(100.0, description="readings per second")
-    stale_after_s: PositiveFloat = 0.25
+    rate_hz: Finite(gt=0, le=1000) = Field(100.0, description="readings per second (a Dynamixel: up to ~1 kHz)")
+    stale_after_s: StaleAfter = 0.25
+
+    @model_validator(mode="after")
+    def _steps(self) -> "KeyboardTriggerConfig":
+        if self.step > self.big_step:
+            raise ValueError(f"step ({self.step:g}) must not exceed big_step ({self.big_step:g})")
+        return self
 
 
 @register_driver("trigger", device=None)
