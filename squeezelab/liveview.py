@@ -28,10 +28,21 @@ Entities (the same in the live view and the replay)::
 Timelines: live, ``clock`` (the rig clock, s: virtual on the simulated rig) and
 ``step`` (steps since the view opened); in a replay, ``time`` (the trial's ``/time``)
 and ``step`` (its step index).
+
+An ``.rrd`` (``--view rrd:PATH``, ``view --save PATH``) is one whole artefact, written
+like every output (:func:`squeezelab.outputs.publish_file`): PATH is locked for the run,
+rerun writes a temporary beside it (``.PATH.xxxx.partial.rrd``), and it is published
+under PATH only after rerun flushed it, closed it (its file sink writes the RRD footer
+and closes the file before ``disconnect`` returns) and the footer is there.  A PATH that exists is refused
+at the start (``view --save PATH --overwrite`` replaces it; ``collect`` and ``eval``
+have no ``--overwrite``); a full disk is one line naming PATH, a non-zero exit, and no
+truncated ``.rrd`` under PATH.
 """
 
 from __future__ import annotations
 
+import atexit
+import errno
 import logging
 import math
 import os
@@ -42,7 +53,7 @@ import threading
 import time
 import uuid
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 
@@ -61,6 +72,9 @@ class ViewError(ValueError):
 
 
 def _rr():
+    # rerun's Rust side logs a failed file sink itself, in several lines on stderr; what
+    # went wrong is reported here in one line instead (RUST_LOG set by the user wins).
+    os.environ.setdefault("RUST_LOG", "off")
     try:
         import rerun as rr
     except ModuleNotFoundError:
@@ -87,31 +101,134 @@ def _viewer_on_path() -> None:
             os.environ["PATH"] = f"{here}{os.pathsep}{os.environ.get('PATH', '')}"
 
 
-def open_stream(target: str, *, recording_id: str | None = None):
-    """A rerun RecordingStream sending to ``target`` (see :func:`parse_target`)."""
+#: The last bytes of a whole .rrd: its footer's magic (rerun >= 0.23 writes it when the
+#: file sink closes; a file cut short by a full disk has none).
+RRD_FOOTER_MAGIC = b"RRF2FOOT"
+
+
+class RrdOutput:
+    """The file behind an ``rrd:`` target: locked and written under a temporary name beside
+    it from its creation on, published by :meth:`finish` when rerun wrote it whole, removed
+    by :meth:`abort` (at the latest when the process exits).  ``inputs``: paths it must
+    never be (the trial a replay reads)."""
+
+    def __init__(self, path: str | Path, *, overwrite: bool = False, inputs: Iterable[str | Path] = (),
+                 flag: str = "--view rrd:") -> None:
+        from squeezelab.outputs import OutputRefused, publish_file
+
+        self.path = Path(path)
+        if not overwrite and os.path.lexists(self.path) and flag.startswith("--view"):
+            raise OutputRefused(f"{flag}{self.path}: {self.path} exists, and collect and eval never replace a "
+                                "file with their view; give a new file name")
+        self._cm = publish_file(self.path, overwrite=overwrite, inputs=inputs, flag=flag)
+        self.tmp: Path = self._cm.__enter__()
+        self.done = False
+        # A run that fails before it closes its view leaves no temporary.
+        atexit.register(self.abort)
+
+    def _whole(self) -> str | None:
+        """None when the temporary is a whole .rrd, else why not."""
+        try:
+            size = self.tmp.stat().st_size
+            with open(self.tmp, "rb") as f:
+                f.seek(max(0, size - 32))
+                tail = f.read()
+        except OSError as e:
+            from squeezelab.outputs import describe_oserror
+
+            return describe_oserror(e)
+        if RRD_FOOTER_MAGIC not in tail:
+            return "the file was cut short (no RRD footer)"
+        return None
+
+    def _reason(self, problem: str) -> str:
+        """rerun says only that its file writer stopped; a full disk is the usual cause."""
+        try:
+            st = os.statvfs(self.tmp.parent)
+            if st.f_bavail * st.f_frsize < (1 << 20):
+                return os.strerror(errno.ENOSPC).lower()
+        except OSError:
+            pass
+        return problem
+
+    def finish(self, problem: str | None) -> None:
+        """After the stream was flushed and disconnected: publish the file, or remove it and
+        raise :class:`squeezelab.outputs.OutputWriteError` naming PATH."""
+        from squeezelab.outputs import OutputWriteError
+
+        if self.done:
+            return
+        problem = problem or self._whole()
+        if problem is not None:
+            err = OutputWriteError(f"{self.path}: could not write the rerun recording ({self._reason(problem)}); "
+                                   "nothing kept under that name")
+            self.abort()
+            raise err
+        self.done = True
+        atexit.unregister(self.abort)
+        self._cm.__exit__(None, None, None)          # publish (no replace unless overwrite)
+
+    def abort(self) -> None:
+        """Remove the temporary and release the lock (nothing under PATH)."""
+        if self.done:
+            return
+        self.done = True
+        atexit.unregister(self.abort)
+        err = RuntimeError("aborted")
+        try:
+            self._cm.__exit__(RuntimeError, err, None)
+        except RuntimeError:
+            pass
+
+
+def open_target(target: str, *, recording_id: str | None = None, overwrite: bool = False,
+                inputs: Iterable[str | Path] = (), flag: str = "--view rrd:") -> tuple[Any, RrdOutput | None]:
+    """A rerun RecordingStream sending to ``target`` (see :func:`parse_target`), and for
+    ``rrd:PATH`` the :class:`RrdOutput` it writes (finish it after :func:`finish_stream`).
+    An existing PATH is refused (:class:`squeezelab.outputs.OutputRefused`) unless ``overwrite``."""
     rr = _rr()
     kind, arg = parse_target(target)
-    stream = rr.RecordingStream(APP_ID, recording_id=recording_id or str(uuid.uuid4()))
-    if kind == "rrd":
-        path = Path(arg)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        stream.save(str(path))
-    elif kind == "connect":
-        stream.connect_grpc(arg)
-    else:
-        _viewer_on_path()
-        try:
-            stream.spawn(memory_limit="25%")
-        except RuntimeError as e:
-            raise ViewError(f"--view rerun: cannot start the rerun viewer ({str(e).splitlines()[0]}); "
-                            "use --view rrd:FILE and open it elsewhere") from None
-    _log_styles(rr, stream)
-    return stream
+    output = RrdOutput(arg, overwrite=overwrite, inputs=inputs, flag=flag) if kind == "rrd" else None
+    try:
+        stream = rr.RecordingStream(APP_ID, recording_id=recording_id or str(uuid.uuid4()))
+        if kind == "rrd":
+            stream.save(str(output.tmp))
+        elif kind == "connect":
+            stream.connect_grpc(arg)
+        else:
+            _viewer_on_path()
+            try:
+                stream.spawn(memory_limit="25%")
+            except RuntimeError as e:
+                raise ViewError(f"--view rerun: cannot start the rerun viewer ({str(e).splitlines()[0]}); "
+                                "use --view rrd:FILE and open it elsewhere") from None
+        _log_styles(rr, stream)
+    except BaseException as e:
+        if output is not None:
+            output.abort()
+            if isinstance(e, (OSError, RuntimeError)) and not isinstance(e, ViewError):
+                from squeezelab.outputs import write_error
+
+                raise write_error(output.path, e, "could not start the rerun recording") from None
+        raise
+    return stream, output
 
 
-def finish_stream(stream: Any, target: str, timeout: float = 30.0) -> str | None:
-    """Flush and disconnect; the first line of what went wrong (the viewer is gone, the
-    disk is full), or None."""
+def open_stream(target: str, *, recording_id: str | None = None):
+    """A rerun RecordingStream sending to a viewer (``rerun``, ``connect:URL``); an
+    ``rrd:`` target needs :func:`open_target` (its file is published at the end)."""
+    if parse_target(target)[0] == "rrd":
+        raise ViewError("an rrd: target is opened with open_target (it is published when finished)")
+    return open_target(target, recording_id=recording_id)[0]
+
+
+#: How much longer than its own timeout a flush is waited for before the stream is abandoned.
+FINISH_GRACE_S = 10.0
+#: Streams whose flush never returned (kept referenced: collecting one would flush it again).
+_ABANDONED: list[Any] = []
+
+
+def _flush_and_disconnect(stream: Any, timeout: float) -> str | None:
     problem = None
     try:
         stream.flush(timeout_sec=timeout)
@@ -122,6 +239,32 @@ def finish_stream(stream: Any, target: str, timeout: float = 30.0) -> str | None
     except Exception as e:  # noqa: BLE001
         problem = problem or str(e).splitlines()[0]
     return problem
+
+
+def finish_stream(stream: Any, target: str, timeout: float = 30.0) -> str | None:
+    """Flush and disconnect; the first line of what went wrong (the viewer is gone, the
+    disk is full), or None.  A file sink is closed (its footer written) by the disconnect.
+
+    Done in a helper thread and waited for at most ``timeout`` + :data:`FINISH_GRACE_S`: rerun-sdk 0.47's
+    flush sometimes never returns once its file writer died on a full disk (its own
+    timeout notwithstanding).  Such a stream is abandoned -- its at-exit flush is
+    unregistered, so the process still ends -- and reported as a problem."""
+    box: dict[str, str | None] = {}
+
+    def run() -> None:
+        box["problem"] = _flush_and_disconnect(stream, timeout)
+
+    t = threading.Thread(target=run, name="rerun-finish", daemon=True)
+    t.start()
+    t.join(timeout + FINISH_GRACE_S)
+    if t.is_alive():
+        _ABANDONED.append(stream)
+        try:
+            _rr().unregister_shutdown()
+        except Exception:  # noqa: BLE001 - an older rerun without it: nothing more to do
+            pass
+        return f"rerun did not finish writing to {target} within {timeout + FINISH_GRACE_S:.0f} s"
+    return box.get("problem")
 
 
 def _log_styles(rr, s) -> None:
@@ -154,7 +297,10 @@ class RerunObserver:
                  jpeg_quality: int | None = None, stream: Any = None) -> None:
         self.rr = _rr()
         self.target = target
-        self.stream = stream if stream is not None else open_stream(target)
+        self.output: RrdOutput | None = None
+        if stream is None:
+            stream, self.output = open_target(target)
+        self.stream = stream
         self.image_every = max(1, int(image_every))
         self.jpeg_quality = jpeg_quality
         self._q: queue.Queue = queue.Queue(maxsize=queue_size)
@@ -188,22 +334,36 @@ class RerunObserver:
         self._put(("finish", result))
 
     def close(self, timeout: float = 30.0) -> None:
-        """Log what is queued, flush and close the stream (the .rrd is complete after this)."""
+        """Log what is queued, flush and close the stream; an ``.rrd`` is published under its
+        name only now, whole.  One that could not be written whole (a full disk) is removed
+        and raises :class:`squeezelab.outputs.OutputWriteError` naming it -- unless the run
+        is already ending on another exception (then it is logged in one line, and that
+        exception goes on): the trial files are written either way."""
         if self._closed:
             return
         self._closed = True
+        in_flight = sys.exc_info()[1] is not None
         try:
             self._q.put(None, timeout=timeout)
         except queue.Full:
             pass
         self._thread.join(timeout)
         problem = finish_stream(self.stream, self.target, timeout)
+        if self.dropped:
+            log.warning("live view: %d step(s) dropped (the view could not keep up)", self.dropped)
+        if self.output is not None:
+            try:
+                self.output.finish(problem)
+            except Exception as e:  # noqa: BLE001 - OutputWriteError / OutputRefused: one line
+                self.error = e
+                if not in_flight:
+                    raise
+                log.warning("live view: %s", e)
+            return
         if problem:        # e.g. the viewer went away; the trial files are written anyway
             log.warning("live view: not all of it reached %s (%s)", self.target, problem)
             if self.error is None:
                 self.error = RuntimeError(problem)
-        if self.dropped:
-            log.warning("live view: %d step(s) dropped (the view could not keep up)", self.dropped)
 
     def __enter__(self) -> "RerunObserver":
         return self
@@ -308,7 +468,9 @@ class ChainedObserver:
 
 
 def open_view(target: str | None, **options: Any) -> RerunObserver | None:
-    """The observer for ``--view TARGET`` (None for no view)."""
+    """The observer for ``--view TARGET`` (None for no view).  ``rrd:PATH`` locks PATH and
+    refuses one that exists (:class:`squeezelab.outputs.OutputRefused`, exit 2): ``collect``
+    and ``eval`` never replace a file with their view."""
     if not target:
         return None
     parse_target(target)
@@ -320,12 +482,36 @@ def open_view(target: str | None, **options: Any) -> RerunObserver | None:
 # ---------------------------------------------------------------------------
 
 
-def replay(path: str | Path, target: str, *, jpeg_quality: int | None = None) -> dict[str, Any]:
-    """Log a recorded trial to ``target`` (``rerun`` / ``rrd:FILE`` / ``connect:URL``)."""
+def replay(path: str | Path, target: str, *, jpeg_quality: int | None = None,
+           overwrite: bool = False) -> dict[str, Any]:
+    """Log a recorded trial to ``target`` (``rerun`` / ``rrd:FILE`` / ``connect:URL``).  An
+    ``rrd:FILE`` that exists is replaced only with ``overwrite`` (never the trial itself),
+    and only once the new one is whole."""
     rr = _rr()
     path = Path(path)
+    if parse_target(target)[0] == "rrd":           # refuse a bad FILE before reading the trial
+        from squeezelab.outputs import check_not_input
+
+        check_not_input(parse_target(target)[1], [path], "--save")
     ep = read_episode(path, images=True, extra=(TRIGGER, COMMAND_WIDTH, AGE))
-    stream = open_stream(target, recording_id=f"{path.stem}-{uuid.uuid4().hex[:8]}")
+    stream, output = open_target(target, recording_id=f"{path.stem}-{uuid.uuid4().hex[:8]}", overwrite=overwrite,
+                                 inputs=[path], flag="--save")
+    try:
+        counts = _replay(rr, stream, path, ep, jpeg_quality)
+    except BaseException:
+        finish_stream(stream, target)
+        if output is not None:
+            output.abort()
+        raise
+    problem = finish_stream(stream, target)
+    if output is not None:
+        output.finish(problem)                  # OutputWriteError naming FILE, nothing under it
+    elif problem:
+        raise ViewError(f"the replay did not reach {target}: {problem}")
+    return counts
+
+
+def _replay(rr, stream: Any, path: Path, ep: Any, jpeg_quality: int | None) -> dict[str, Any]:
     a = ep.attrs
     p_rest = _f(a.get("p_rest"))
     ref = p_rest if math.isfinite(p_rest) else 0.0
@@ -373,7 +559,4 @@ def replay(path: str | Path, target: str, *, jpeg_quality: int | None = None) ->
             frames += 1
     stream.set_time("time", duration=float(ep.time[-1]) if n else 0.0)
     stream.log("events", rr.TextLog(f"finished: {ep.stop_reason}"))
-    problem = finish_stream(stream, target)
-    if problem:
-        raise ViewError(f"the replay did not reach {target}: {problem}")
     return {"steps": n, "frames": frames, "scale_readings": int(len(ep.scale_time))}

@@ -271,7 +271,8 @@ def test_a_failed_export_leaves_nothing_under_out(source, tmp_path, monkeypatch)
     with pytest.raises(RuntimeError):
         lr.export_lerobot([source], tmp_path / "out")
     assert not (tmp_path / "out").exists()
-    assert list(tmp_path.iterdir()) == []
+    # no temporary left; only the lock file (kept by design: removing it would race a waiting writer)
+    assert [p.name for p in tmp_path.iterdir()] == [".out.lock"]
 
 
 def test_killed_export_leaves_nothing_under_out(tmp_path):

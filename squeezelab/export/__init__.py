@@ -5,9 +5,17 @@
 * :mod:`squeezelab.export.merge` -- one squeezelab dataset from several folders or rigs.
 
 All of them read trials through :mod:`squeezelab.episodes` and write their output
-into a hidden temporary folder beside ``OUT`` that is renamed into place when
-everything is written, so an interrupted run never leaves a half-written dataset
-under the final name.
+through :func:`output_folder` (:func:`squeezelab.outputs.publish_folder`): OUT is locked
+for the whole run (a second export into it is refused, exit 2), written into a hidden
+temporary folder beside it and published at the end without replacing anything; an
+existing OUT is replaced only with ``--overwrite``, never while a ``collect`` holds its
+``DIR/.lock``, and never when it is one of the inputs (or inside or around one).  A
+failed run (a full disk, a read-only folder) is one line naming the path, and leaves
+nothing under OUT and no temporary behind.
+
+A trial file that is not consistent (per-step datasets of different lengths, a missing
+``/observations/pressure``, a ``/time`` that is not numbers) is left out BY NAME with a
+line, like an incomplete trial: the rest of the dataset stays usable (docs/export.md).
 """
 
 from __future__ import annotations
@@ -16,21 +24,29 @@ import contextlib
 import json
 import math
 import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
 import h5py
+import numpy as np
 
+from squeezelab import episodes as _episodes
 from squeezelab.episodes import (
-    ACTION, IMAGES, QPOS, EpisodeError, episode_index, list_episodes, open_episode, read_attrs,
+    ACTION, AGE, AGENT_ACTION, COMMAND_WIDTH, IMAGES, PHASE, PRESSURE, QPOS, STATE_DIM, TIME, TIMING_ACTUAL,
+    TIMING_COMPUTE, TIMING_SCHEDULED, TIMING_TICK, TRIGGER, EpisodeError, episode_index, list_episodes,
+    open_episode, read_attrs,
 )
+from squeezelab.outputs import OutputRefused, OutputWriteError, publish_folder, write_error
 
 
 class ExportError(ValueError):
     """Bad input for an export or a merge (exit code 2): one line, naming what is wrong."""
+
+
+#: Datasets with one row per control step: in a consistent file each has as many rows as /time.
+STEP_DATASETS = (TIME, PHASE, QPOS, IMAGES, PRESSURE, TRIGGER, AGE, ACTION, AGENT_ACTION, COMMAND_WIDTH,
+                 TIMING_TICK, TIMING_SCHEDULED, TIMING_ACTUAL, TIMING_COMPUTE)
 
 
 @dataclass
@@ -74,50 +90,98 @@ class TrialRef:
         return rig.get("name") if isinstance(rig, dict) else None
 
 
-def probe(path: Path, folder: Path | None = None) -> TrialRef:
-    """Read a trial's attributes and shapes (not its data)."""
-    from squeezelab.episodes import TIME, TRIGGER
+def _consistent(f: h5py.File, path: Path) -> int:
+    """The number of steps of an open trial file, or EpisodeError naming what is inconsistent.
 
+    The reader's own check (:func:`squeezelab.episodes.check_trial_file`) comes first where
+    it exists; these shape and type checks hold without it (they read no data)."""
+    check = getattr(_episodes, "check_trial_file", None)   # being added to episodes.py (issue 24)
+    if check is not None:
+        check(f, path)
+    for name in (TIME, PRESSURE):
+        obj = f.get(name)
+        if obj is None:
+            raise EpisodeError(f"{path}: missing /{name}")
+        if not isinstance(obj, h5py.Dataset):
+            raise EpisodeError(f"{path}: /{name} is not a dataset")
+    t = f[TIME]
+    if t.ndim != 1:
+        raise EpisodeError(f"{path}: /{TIME} has shape {t.shape}, not one value per step")
+    if t.dtype.kind not in "fiu":
+        raise EpisodeError(f"{path}: /{TIME} holds {t.dtype} values, not numbers")
+    steps = int(t.shape[0])
+    for name in STEP_DATASETS:
+        obj = f.get(name)
+        if obj is None:
+            continue
+        if not isinstance(obj, h5py.Dataset):
+            raise EpisodeError(f"{path}: /{name} is not a dataset")
+        if obj.ndim == 0 or obj.shape[0] != steps:
+            raise EpisodeError(f"{path}: /{name} has shape {obj.shape} for {steps} steps")
+        if obj.dtype.kind not in "fiub":
+            raise EpisodeError(f"{path}: /{name} holds {obj.dtype} values, not numbers")
+    if QPOS in f and f[QPOS].shape[1:] != (STATE_DIM,):
+        raise EpisodeError(f"{path}: /{QPOS} has shape {f[QPOS].shape}, not ({steps}, {STATE_DIM})")
+    if ACTION in f and f[ACTION].shape[1:] != (1,):
+        raise EpisodeError(f"{path}: /{ACTION} has shape {f[ACTION].shape}, not ({steps}, 1)")
+    return steps
+
+
+def probe(path: Path, folder: Path | None = None) -> TrialRef:
+    """Read a trial's attributes and shapes (not its data); EpisodeError for a file that is
+    unreadable or inconsistent."""
     f = open_episode(path)
     try:
         attrs = read_attrs(f)
         for name in ("agent", "complete", "schema_version"):
             if name not in attrs:
                 raise EpisodeError(f"{path}: missing attribute {name}")
-        if TIME not in f:
-            raise EpisodeError(f"{path}: missing /{TIME}")
-        steps = int(f[TIME].shape[0])
+        steps = _consistent(f, Path(path))
         shape = None
         if IMAGES in f:
             ds = f[IMAGES]
-            if ds.ndim != 4 or ds.shape[0] != steps or ds.shape[3] != 3:
-                raise EpisodeError(f"{path}: /{IMAGES} has shape {ds.shape} for {steps} steps")
+            if ds.ndim != 4 or ds.shape[3] != 3 or ds.dtype != np.uint8:
+                raise EpisodeError(f"{path}: /{IMAGES} has shape {ds.shape} ({ds.dtype}), not (steps, H, W, 3) uint8")
             shape = (int(ds.shape[1]), int(ds.shape[2]))
         has_gripper = QPOS in f and ACTION in f
         return TrialRef(path=Path(path), folder=Path(folder) if folder else Path(path).parent, attrs=attrs,
                         steps=steps, image_shape=shape, has_gripper=has_gripper, has_trigger=TRIGGER in f)
-    except OSError as e:
-        raise EpisodeError(f"{path}: unreadable ({e})") from None
+    except (OSError, RuntimeError, KeyError, TypeError) as e:
+        raise EpisodeError(f"{path}: unreadable ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
     finally:
         f.close()
 
 
-def find_trials(inputs: Iterable[str | Path]) -> list[TrialRef]:
+def find_trials(inputs: Iterable[str | Path]) -> tuple[list[TrialRef], list[tuple[Path, str]]]:
     """The finished trial files of each input (a dataset folder or one trial file), in
-    input order and trial order within a folder.  A missing input is an error."""
+    input order and trial order within a folder, and the files left out because they are
+    unreadable or inconsistent (path, reason).  A missing input, or a folder without
+    trial files, is an error."""
     refs: list[TrialRef] = []
+    broken: list[tuple[Path, str]] = []
+
+    def add(f: Path, folder: Path) -> None:
+        try:
+            refs.append(probe(f, folder))
+        except EpisodeError as e:
+            reason = str(e)
+            prefix = f"{f}: "
+            broken.append((f, "not a usable trial file: " + (reason[len(prefix):] if reason.startswith(prefix)
+                                                              else reason)))
+
     for item in inputs:
         p = Path(item)
         if p.is_dir():
             files = list_episodes(p)
             if not files:
                 raise ExportError(f"{p}: no episode_*.hdf5 files")
-            refs.extend(probe(f, p) for f in files)
+            for f in files:
+                add(f, p)
         elif p.is_file():
-            refs.append(probe(p, p.parent))
+            add(p, p.parent)
         else:
             raise ExportError(f"{p}: no such file or folder")
-    return refs
+    return refs, broken
 
 
 def camera_label(shape: tuple[int, int] | None) -> str:
@@ -146,45 +210,94 @@ def finite_or_none(x: Any) -> float | None:
     return x if math.isfinite(x) else None
 
 
+def check_finite(path: Path, **arrays: Any) -> None:
+    """ExportError naming the trial and the first series with a NaN or an infinity: an
+    export's statistics (and a policy trained on it) would be NaN or null."""
+    for name, a in arrays.items():
+        if a is None:
+            continue
+        x = np.asarray(a)
+        if x.dtype.kind != "f":
+            continue
+        bad = ~np.isfinite(x)
+        if bad.any():
+            step = int(np.argwhere(bad)[0][0])
+            what = "NaN" if np.isnan(x).any() else "infinite"
+            raise ExportError(f"{path}: /{name} holds {int(bad.sum())} non-finite value(s) ({what}, first at step "
+                              f"{step}); not exported (leave the trial out of the inputs)")
+
+
+# ---------------------------------------------------------------------------
+# Writing the output
+# ---------------------------------------------------------------------------
+
+
 @contextlib.contextmanager
-def atomic_folder(out: str | Path, *, overwrite: bool = False) -> Iterator[Path]:
-    """A temporary folder beside ``out`` that becomes ``out`` when the block ends
-    without an error (and is removed when it raises or the process is stopped
-    before).  ``out`` must not exist, or be an empty folder, unless ``overwrite``."""
+def output_folder(out: str | Path, *, overwrite: bool = False, inputs: Iterable[str | Path] = (),
+                  command: str | None = None) -> Iterator[Path]:
+    """:func:`squeezelab.outputs.publish_folder` for an export or a merge: yields the
+    temporary folder; a file-system error while it is written (a full disk, a read-only
+    folder) becomes :class:`OutputWriteError` naming ``out``, and the temporary is removed."""
     out = Path(out)
-    if out.exists():
-        if out.is_dir() and not any(out.iterdir()):
-            out.rmdir()
-        elif not overwrite:
-            raise ExportError(f"{out} exists; give a new folder (or --overwrite)")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    with publish_folder(out, overwrite=overwrite, inputs=inputs, command=command) as root:
+        try:
+            yield root
+        except (ExportError, OutputRefused, OutputWriteError, EpisodeError):
+            raise
+        except OSError as e:                 # av.error.OSError and pyarrow's IO errors are OSErrors too
+            raise write_error(out, e) from None
+
+
+def _discard_writes(f: h5py.File) -> None:
+    """Point the descriptor of ``f`` (sec2 driver) at /dev/null: what HDF5 still wants to
+    write is dropped, so its close succeeds.  Without this, an HDF5 file whose close fails
+    (a full disk) stays open in the library and the interpreter segfaults at exit (rc 139);
+    :func:`squeezelab.episodes._discard_writes` does the same for the trial writer."""
     try:
-        yield tmp
-        _fsync_tree(tmp)
-        if out.exists():                      # --overwrite: move the old one aside first
-            old = out.with_name(f".{out.name}.old-{os.getpid()}")
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        fd = f.id.get_vfd_handle()
+        null = os.open(os.devnull, os.O_RDWR)
+    except Exception:  # noqa: BLE001 - not a plain file descriptor: nothing to do
+        return
+    try:
+        if isinstance(fd, int) and fd >= 0:
+            os.dup2(null, fd)
+    except OSError:
+        pass
+    finally:
+        os.close(null)
+
+
+@contextlib.contextmanager
+def h5_file(path: str | Path, mode: str = "w") -> Iterator[h5py.File]:
+    """An HDF5 file written for an export or a merge.  Its data reaches the disk at the
+    latest at the close; when a write or the close fails, the file's last writes are
+    dropped (:func:`_discard_writes`) so that it closes, and the error (an OSError naming
+    the file) goes on: the caller's temporary folder is removed with it."""
+    path = Path(path)
+    f = h5py.File(path, mode, locking=False)
+    try:
+        yield f
+        f.flush()
+    except BaseException as e:
+        _discard_writes(f)
+        with contextlib.suppress(Exception):
+            f.close()
+        if isinstance(e, (OSError, RuntimeError)) and not isinstance(e, EpisodeError):
+            raise OSError(getattr(e, "errno", None) or 0, str(e), str(path)) from None
         raise
+    try:
+        f.close()
+    except Exception as e:  # noqa: BLE001 - HDF5 reports a failed final write as OSError or RuntimeError
+        _discard_writes(f)
+        with contextlib.suppress(Exception):
+            f.close()
+        raise OSError(getattr(e, "errno", None) or 0, str(e), str(path)) from None
 
 
-def _fsync_tree(root: Path) -> None:
-    for dirpath, _dirs, files in os.walk(root):
-        for name in files:
-            with contextlib.suppress(OSError):
-                fd = os.open(os.path.join(dirpath, name), os.O_RDONLY)
-                try:
-                    os.fsync(fd)
-                finally:
-                    os.close(fd)
-
-
+def write_json(path: Path, data: Any, **kw: Any) -> None:
+    """A JSON file inside the temporary output folder (it is published with the folder)."""
+    with open(path, "w", encoding="utf-8") as f:
+        f.write(json.dumps(data, **kw))
 
 
 def copy_attrs(src: h5py.AttributeManager, dst: h5py.AttributeManager) -> None:

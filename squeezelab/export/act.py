@@ -41,20 +41,20 @@ exported unless ``--include-incomplete``.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
 
-import h5py
 import numpy as np
 
 from squeezelab import __version__
 from squeezelab.episodes import (
     ACT_IS_PAD, ACT_QVEL, ACTION, IMAGE_CAM, PHASE, PRESSURE, QPOS, STATE_DIM, TIME, read_episode,
 )
-from squeezelab.export import ExportError, atomic_folder, find_trials, finite_or_none, one_value
+from squeezelab.export import (
+    ExportError, check_finite, find_trials, finite_or_none, h5_file, one_value, output_folder, write_json,
+)
 from squeezelab.export.lerobot import select_trials
 from squeezelab.metrics import sigma
 
@@ -105,21 +105,25 @@ def export_act(
         raise ExportError(f"--act-length must be one of {', '.join(LENGTH_MODES)}, not {length!r}")
     t_start = time.perf_counter()
     inputs = [inputs] if isinstance(inputs, (str, Path)) else list(inputs)
-    refs, left_out = select_trials(find_trials(inputs), include_incomplete)
-    if not refs:
-        raise ExportError("no trials to export" + (f" ({len(left_out)} left out: {left_out[0][1]})" if left_out else ""))
-    rate = one_value(refs, "control rate", lambda r: r.rate_hz)
-    image_shape = one_value(refs, "camera size", lambda r: r.image_shape)
-    steps = [r.steps for r in refs]
-    T = max(steps) if length == "pad" else min(steps)
-    padded = sum(T - s for s in steps if s < T)
-    dropped = sum(s - T for s in steps if s > T)
-    index = []
-    with atomic_folder(out, overwrite=overwrite) as root:
+    with output_folder(out, overwrite=overwrite, inputs=inputs) as root:
+        found, broken = find_trials(inputs)
+        refs, left_out = select_trials(found, include_incomplete)
+        left_out = broken + left_out
+        if not refs:
+            raise ExportError("no trials to export" + (f" ({len(left_out)} left out: {left_out[0][0]}: {left_out[0][1]})"
+                                                       if left_out else ""))
+        rate = one_value(refs, "control rate", lambda r: r.rate_hz)
+        image_shape = one_value(refs, "camera size", lambda r: r.image_shape)
+        steps = [r.steps for r in refs]
+        T = max(steps) if length == "pad" else min(steps)
+        padded = sum(T - s for s in steps if s < T)
+        dropped = sum(s - T for s in steps if s > T)
+        index = []
         for i, r in enumerate(refs):
             if progress is not None:
                 progress(i, len(refs), r.path)
             ep = read_episode(r.path, images=image_shape is not None)
+            check_finite(r.path, **{QPOS: ep.qpos, ACTION: ep.action})
             n = len(ep.time)
             is_pad = np.zeros(T, dtype=bool)
             is_pad[min(n, T):] = True
@@ -129,7 +133,7 @@ def export_act(
             if n < T:
                 t = np.concatenate([t, t[-1] + np.arange(1, T - n + 1) / rate])
             t = t[:T]
-            with h5py.File(root / act_name(i), "w") as f:
+            with h5_file(root / act_name(i), "w") as f:
                 f.create_dataset(QPOS, data=qpos)
                 f.create_dataset(QVEL, data=np.zeros((T, STATE_DIM), np.float32))
                 f.create_dataset(ACTION, data=action)
@@ -160,13 +164,13 @@ def export_act(
             index.append({"file": act_name(i), "source_file": str(r.path.resolve()), "recorded_steps": n,
                           "valid_steps": min(n, T), "agent": str(r.attrs.get("agent", "?")),
                           "trial": r.attrs.get("trial"), "sigma_pa": s})
-        (root / "export.json").write_text(json.dumps({
+        write_json(root / "export.json", {
             "format": "act (tonyzhaozh/act utils.py)", "software_version": __version__,
             "num_episodes": len(refs), "episode_len": T, "length_mode": length,
             "camera_names": [IMAGE_CAM] if image_shape is not None else [],
             "state_dim": STATE_DIM, "action_dim": 1, "padded_steps": padded, "dropped_steps": dropped,
             "episodes": index, "left_out": [{"file": str(p), "reason": why} for p, why in left_out],
-        }, indent=1, default=lambda o: o.item() if hasattr(o, "item") else str(o)), encoding="utf-8")
+        }, indent=1, default=lambda o: o.item() if hasattr(o, "item") else str(o))
     return ActExport(out=Path(out), episodes=len(refs), length=T, mode=length, padded_steps=padded,
                      dropped_steps=dropped, exported=[r.path for r in refs], left_out=left_out,
                      seconds=time.perf_counter() - t_start)

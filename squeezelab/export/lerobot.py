@@ -57,10 +57,11 @@ import numpy as np
 
 from squeezelab import __version__
 from squeezelab.episodes import (
-    AGE, AGE_NAMES, AGENT_ACTION, COMMAND_WIDTH, IMAGE_CAM, QPOS_NAMES, STATE_DIM, TRIGGER, read_episode,
+    ACTION, AGE, AGE_NAMES, AGENT_ACTION, COMMAND_WIDTH, IMAGE_CAM, QPOS, QPOS_NAMES, STATE_DIM, TRIGGER,
+    read_episode,
 )
 from squeezelab.export import (
-    ExportError, TrialRef, atomic_folder, find_trials, finite_or_none, one_value,
+    ExportError, TrialRef, check_finite, find_trials, finite_or_none, one_value, output_folder, write_json,
 )
 from squeezelab.metrics import scale_fit, sigma
 
@@ -547,23 +548,26 @@ def export_lerobot(
     t_start = time.perf_counter()
     out = Path(out)
     inputs = [inputs] if isinstance(inputs, (str, Path)) else list(inputs)
-    refs, left_out = select_trials(find_trials(inputs), include_incomplete)
-    if not refs:
-        raise ExportError("no trials to export" + (f" ({len(left_out)} left out: {left_out[0][1]})" if left_out else ""))
-    rate = one_value(refs, "control rate", lambda r: r.rate_hz)
-    if abs(rate - round(rate)) > 1e-9 or round(rate) <= 0:
-        raise ExportError(f"LeRobot needs a whole number of frames per second; the trials run at {rate:g} Hz")
-    fps = int(round(rate))
-    image_shape = one_value(refs, "camera size", lambda r: r.image_shape)
-    with_trigger = any(r.has_trigger for r in refs)
     if action not in ACTION_MODES:
         raise ExportError(f"--action must be one of {', '.join(ACTION_MODES)}, not {action!r}")
-    features = features_for(image_shape, with_trigger, action)
-    codec = pick_codec(vcodec) if image_shape is not None else None
-    schema = data_schema(features)
-    numeric = [k for k, ft in features.items() if ft["dtype"] not in ("video", "image")]
+    with output_folder(out, overwrite=overwrite, inputs=inputs) as root:
+        found, broken = find_trials(inputs)
+        refs, left_out = select_trials(found, include_incomplete)
+        left_out = broken + left_out
+        if not refs:
+            raise ExportError("no trials to export" + (f" ({len(left_out)} left out: {left_out[0][0]}: {left_out[0][1]})"
+                                                       if left_out else ""))
+        rate = one_value(refs, "control rate", lambda r: r.rate_hz)
+        if abs(rate - round(rate)) > 1e-9 or round(rate) <= 0:
+            raise ExportError(f"LeRobot needs a whole number of frames per second; the trials run at {rate:g} Hz")
+        fps = int(round(rate))
+        image_shape = one_value(refs, "camera size", lambda r: r.image_shape)
+        with_trigger = any(r.has_trigger for r in refs)
+        features = features_for(image_shape, with_trigger, action)
+        codec = pick_codec(vcodec) if image_shape is not None else None
+        schema = data_schema(features)
+        numeric = [k for k, ft in features.items() if ft["dtype"] not in ("video", "image")]
 
-    with atomic_folder(out, overwrite=overwrite) as root:
         data = _RollingParquet(root, DATA_PATH, schema, DATA_FILE_MB)
         video = (_RollingVideo(root, VIDEO_KEY, fps, image_shape, codec, limit_mb=VIDEO_FILE_MB)
                  if image_shape is not None else None)
@@ -577,6 +581,7 @@ def export_lerobot(
                     progress(i, len(refs), r.path)
                 ep = read_episode(r.path, images=image_shape is not None,
                                   extra=(AGE, AGENT_ACTION, COMMAND_WIDTH, TRIGGER))
+                check_finite(r.path, **{QPOS: ep.qpos, ACTION: ep.action, COMMAND_WIDTH: ep.extra.get(COMMAND_WIDTH)})
                 n = len(ep.time)
                 cols = _columns(ep, features, fps, frame0, i)
                 chunk, file = data.write(_table(pa, schema, cols))
@@ -613,8 +618,7 @@ def export_lerobot(
         if video is not None:
             stats[VIDEO_KEY] = aggregate_stats(img_stats)
             features[VIDEO_KEY]["info"] = video_info(video.paths[0])
-        (root / "meta" / "stats.json").write_text(
-            json.dumps({k: _jsonable(v) for k, v in stats.items()}, indent=4), encoding="utf-8")
+        write_json(root / "meta" / "stats.json", {k: _jsonable(v) for k, v in stats.items()}, indent=4)
         info = {
             "codebase_version": CODEBASE_VERSION,
             "robot_type": ROBOT_TYPE,
@@ -630,13 +634,13 @@ def export_lerobot(
             "video_path": VIDEO_PATH if video is not None else None,
             "features": features,
         }
-        (root / "meta" / "squeezelab.json").write_text(json.dumps({
+        write_json(root / "meta" / "squeezelab.json", {
             "software_version": __version__, "repo_id": repo_id, "video_codec": codec,
             "inputs": [str(Path(p)) for p in inputs],
             "episodes": [str(r.path.resolve()) for r in refs],
             "left_out": [{"file": str(p), "reason": why} for p, why in left_out],
-        }, indent=1), encoding="utf-8")
-        (root / "meta" / "info.json").write_text(json.dumps(info, indent=4), encoding="utf-8")
+        }, indent=1)
+        write_json(root / "meta" / "info.json", info, indent=4)
     return LeRobotExport(out=out, episodes=len(rows), frames=frame0, codec=codec, fps=fps,
                          exported=[r.path for r in refs], left_out=left_out,
                          seconds=time.perf_counter() - t_start)

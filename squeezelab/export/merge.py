@@ -18,8 +18,15 @@ byte for byte, in input order and trial order, to ``OUT/episode_NNNN.hdf5`` with
 Refused with one line (exit code 2): trials of different ``schema_version``s, trials
 with a gripper whose camera sizes differ (one with frames and one without counts as
 different) or whose control rates differ, the same source file twice (same path, or the
-same bytes: a copy, or a trial merged before whose ``source_sha256`` matches), and an
-OUT that exists.  OUT is written in a temporary folder and renamed at the end.
+same bytes: a copy, or a trial merged before whose ``source_sha256`` matches), the same
+trial twice by content (:func:`content_digest`: its step data and its draws, not its time
+stamps -- two runs with the same seed record the same trials in files whose bytes differ
+only by time stamps), an OUT that exists (without ``overwrite``) and an OUT that is, or is
+inside or around, an input.  ``drop_duplicates`` drops the later copies instead (each
+reported in ``MergeResult.dropped``).  A trial file that is unreadable or inconsistent
+is left out by name (``MergeResult.left_out``, and ``left_out`` in the manifest); the
+rest is merged.  OUT is written through :func:`squeezelab.export.output_folder`: locked,
+in a temporary folder beside it, published at the end.
 """
 
 from __future__ import annotations
@@ -32,13 +39,28 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 import h5py
+import numpy as np
 
 from squeezelab import SCHEMA_VERSION, __version__
 from squeezelab.episodes import (
-    SOURCE_ATTRS, episode_name, manifest_entry, read_manifest, write_manifest,
+    AGE, BOTTLE_TIME, SCALE_TIME, SOURCE_ATTRS, TIME, TIMING_ACTUAL, TIMING_COMPUTE, TIMING_SCHEDULED,
+    TIMING_TICK, EpisodeError, episode_name, manifest_entry, open_episode, read_manifest, write_manifest,
 )
-from squeezelab.export import ExportError, TrialRef, atomic_folder, camera_label, find_trials
+from squeezelab.export import (
+    ExportError, TrialRef, camera_label, find_trials, h5_file, output_folder,
+)
 from squeezelab.metrics import sigma
+from squeezelab.outputs import describe_oserror
+
+#: Datasets left out of a trial's content digest: time stamps (the clock's, which differ
+#: from one run to the next even when everything measured is the same) and the timing
+#: of the loop and the sensors' ages (measured on that clock).
+DIGEST_SKIP = frozenset((TIME, TIMING_TICK, TIMING_SCHEDULED, TIMING_ACTUAL, TIMING_COMPUTE, SCALE_TIME,
+                         BOTTLE_TIME, AGE))
+#: Root attributes in the digest: the trial's draws (where it started, what it aimed at,
+#: the seed), and the bottle's parameters (``bottle_*``).  Not its run, its time stamps,
+#: its software, its index or bottle number (merge renumbers them) or its provenance.
+DIGEST_ATTRS = ("p_rest", "p_init", "p_upright", "setpoint", "seed")
 
 
 @dataclass
@@ -47,6 +69,51 @@ class MergeResult:
     trials: int
     sources: list[dict[str, Any]] = field(default_factory=list)
     seconds: float = 0.0
+    #: (dropped file, the file already in the result with the same trial), with ``drop_duplicates``
+    dropped: list[tuple[Path, Path]] = field(default_factory=list)
+    #: (file, reason): unreadable or inconsistent trial files, not merged
+    left_out: list[tuple[Path, str]] = field(default_factory=list)
+
+
+def _digest_value(h, v: Any) -> None:
+    if isinstance(v, bytes):
+        v = v.decode("utf-8", "replace")
+    if isinstance(v, np.ndarray):
+        h.update(repr((v.dtype.str, v.shape)).encode())
+        h.update(np.ascontiguousarray(v).tobytes())
+        return
+    if isinstance(v, np.generic):
+        v = v.item()
+    h.update(repr((type(v).__name__, v)).encode())
+
+
+def content_digest(path: Path) -> str:
+    """The sha256 of what a trial IS, not of its file: every dataset but the time stamps
+    (:data:`DIGEST_SKIP`) -- pressure, qpos, action, images, phase, trigger, scale weights,
+    bottle pressure, ... -- by name, dtype, shape and bytes, and its draws
+    (:data:`DIGEST_ATTRS` and ``bottle_*`` attributes).  Two runs with the same seed on the
+    virtual clock give trials with equal digests in files whose bytes differ; a trial
+    merged before keeps its digest (merge changes only indices and provenance)."""
+    h = hashlib.sha256()
+    f = open_episode(path)
+    try:
+        names: list[str] = []
+        f.visititems(lambda name, obj: names.append(name) if isinstance(obj, h5py.Dataset) else None)
+        for name in sorted(names):
+            if name in DIGEST_SKIP:
+                continue
+            h.update(b"\0ds\0" + name.encode())
+            _digest_value(h, f[name][...])
+        for k in sorted(f.attrs):
+            if k in DIGEST_ATTRS or k.startswith("bottle_"):
+                h.update(b"\0at\0" + k.encode())
+                _digest_value(h, f.attrs[k])
+    except (OSError, RuntimeError, KeyError) as e:
+        raise EpisodeError(f"{path}: unreadable data ({str(e).splitlines()[0] if str(e) else type(e).__name__})") \
+            from None
+    finally:
+        f.close()
+    return h.hexdigest()
 
 
 def file_sha256(path: Path) -> str:
@@ -93,44 +160,67 @@ def _check(refs: list[TrialRef]) -> None:
         raise ExportError(f"cannot merge control rates {fa:g} Hz and {fb:g} Hz: {ra.path} and {rb.path}")
 
 
-def merge(inputs: Iterable[str | Path], out: str | Path, *,
-          progress: Callable[[int, int, Path], None] | None = None) -> MergeResult:
+def merge(inputs: Iterable[str | Path], out: str | Path, *, overwrite: bool = False,
+          drop_duplicates: bool = False, progress: Callable[[int, int, Path], None] | None = None,
+          on_drop: Callable[[Path, Path], None] | None = None) -> MergeResult:
     t_start = time.perf_counter()
     inputs = [inputs] if isinstance(inputs, (str, Path)) else list(inputs)
     out = Path(out)
-    if out.exists() and not (out.is_dir() and not any(out.iterdir())):
-        raise ExportError(f"{out} exists; merge writes a new folder")
-    refs = find_trials(inputs)
-    if not refs:
-        raise ExportError("no trials to merge")
-    _check(refs)
+    with output_folder(out, overwrite=overwrite, inputs=inputs) as root:
+        found, left_out = find_trials(inputs)
+        if not found:
+            raise ExportError("no trials to merge" + (f" ({len(left_out)} left out: {left_out[0][0]}: {left_out[0][1]})"
+                                                      if left_out else ""))
 
-    # Identity: a source file's bytes, or for a trial merged before, its first source's.
-    seen_path: dict[Path, Path] = {}
-    seen_hash: dict[str, Path] = {}
-    ident: list[str] = []
-    for r in refs:
-        real = r.path.resolve()
-        if real in seen_path:
-            raise ExportError(f"{r.path}: the same trial file is given twice")
-        seen_path[real] = r.path
-        digest = str(r.attrs.get("source_sha256") or "") or file_sha256(r.path)
-        if digest in seen_hash:
-            raise ExportError(f"{r.path} and {seen_hash[digest]} are the same trial (sha256 {digest[:12]}); "
-                              "it would be merged twice")
-        seen_hash[digest] = r.path
-        ident.append(digest)
+        _check(found)           # incompatible inputs first: a clearer refusal than a duplicate of them
 
-    manifests: dict[Path, dict[str, Any]] = {}
-    for r in refs:
-        if r.folder not in manifests:
-            manifests[r.folder] = read_manifest(r.folder)
+        # Identity: a source file's bytes, or for a trial merged before, its first source's;
+        # and its content (step data and draws), whatever its file's time stamps.
+        seen_path: dict[Path, Path] = {}
+        seen_hash: dict[str, Path] = {}
+        seen_content: dict[str, Path] = {}
+        dropped: list[tuple[Path, Path]] = []
+        refs: list[TrialRef] = []
+        ident: list[str] = []
+        for r in found:
+            real = r.path.resolve()
+            if real in seen_path:
+                raise ExportError(f"{r.path}: the same trial file is given twice")
+            seen_path[real] = r.path
+            src_sha = str(r.attrs.get("source_sha256") or "")
+            try:
+                digest = src_sha if src_sha not in ("", "null") else file_sha256(r.path)
+                content = content_digest(r.path)
+            except (EpisodeError, OSError) as e:
+                why = str(e).removeprefix(f"{r.path}: ") if isinstance(e, EpisodeError) else describe_oserror(e)
+                left_out.append((r.path, "not a usable trial file: " + why))
+                continue
+            first = seen_hash.get(digest) or seen_content.get(content)
+            if first is not None:
+                if drop_duplicates:
+                    dropped.append((r.path, first))
+                    if on_drop is not None:
+                        on_drop(r.path, first)
+                    continue
+                how = f"sha256 {digest[:12]}" if digest in seen_hash else "the same step data and draws"
+                raise ExportError(f"{r.path} and {first} are the same trial ({how}); it would be merged twice "
+                                  "(--drop-duplicates keeps the first and drops the copies)")
+            seen_hash[digest] = r.path
+            seen_content[content] = r.path
+            refs.append(r)
+            ident.append(digest)
+        if not refs:
+            raise ExportError(f"no trials to merge ({len(left_out)} left out: {left_out[0][0]}: {left_out[0][1]})")
 
-    bottles: dict[tuple[str, Any], int] = {}
-    entries: list[dict[str, Any]] = []
-    runs: list[dict[str, Any]] = []
-    sources: dict[Path, dict[str, Any]] = {}
-    with atomic_folder(out) as root:
+        manifests: dict[Path, dict[str, Any]] = {}
+        for r in refs:
+            if r.folder not in manifests:
+                manifests[r.folder] = read_manifest(r.folder)
+
+        bottles: dict[tuple[str, Any], int] = {}
+        entries: list[dict[str, Any]] = []
+        runs: list[dict[str, Any]] = []
+        sources: dict[Path, dict[str, Any]] = {}
         for folder, m in manifests.items():
             rig = next((r.rig for r in refs if r.folder == folder), None)
             for k, run in enumerate(m.get("runs", [])):
@@ -162,7 +252,7 @@ def merge(inputs: Iterable[str | Path], out: str | Path, *,
                 }
             if prov.get("source_run") is None:
                 prov["source_run"] = -1
-            with h5py.File(tmp, "r+") as f:
+            with h5_file(tmp, "r+") as f:
                 for k, v in prov.items():
                     f.attrs[k] = v
                 f.attrs["trial"] = i
@@ -180,8 +270,10 @@ def merge(inputs: Iterable[str | Path], out: str | Path, *,
             src["trials"] += 1
         manifest = {"schema_version": refs[0].schema_version if refs[0].schema_version is not None else SCHEMA_VERSION,
                     "created": entries[0]["finished"] if entries else None, "runs": runs, "trials": entries,
-                    "merged_from": list(sources.values())}
+                    "merged_from": list(sources.values()),
+                    "left_out": [{"file": str(p), "reason": why} for p, why in left_out],
+                    "dropped_duplicates": [{"file": str(p), "same_as": str(q)} for p, q in dropped]}
         manifest["schema_version"] = int(manifest["schema_version"])
         write_manifest(root, manifest)
     return MergeResult(out=out, trials=len(entries), sources=list(sources.values()),
-                       seconds=time.perf_counter() - t_start)
+                       seconds=time.perf_counter() - t_start, dropped=dropped, left_out=left_out)
