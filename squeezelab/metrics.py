@@ -15,7 +15,10 @@ __all__ = ["DISCARD_S", "LineFit", "RunningStd", "scale_fit", "sigma"]
 def sigma(time: np.ndarray, pressure: np.ndarray, discard: float = DISCARD_S) -> float:
     """The score: standard deviation (Pa) of the pressure after the first ``discard`` s of ``/time``.
 
-    Population standard deviation (ddof = 0), NaN when fewer than two samples remain.
+    Population standard deviation (ddof = 0) over the finite samples in the window: a NaN or
+    infinite sample (a dropped reading) is left out, not propagated -- the callers that report
+    (``squeezelab score``, :class:`squeezelab.scoring.TrialScore`) count and name them.  NaN when
+    fewer than two finite samples remain.
     """
     t = np.asarray(time, dtype=np.float64)
     p = np.asarray(pressure, dtype=np.float64)

@@ -9,13 +9,18 @@ against time, the discarded window shaded, the scale's line fit).
 matplotlib is imported only when a figure is drawn, and only through its Agg
 (file) backend, without pyplot: no display is needed and no global state is
 touched.  Without matplotlib, :class:`PlotsUnavailable` says how to install it.
+
+A figure is one whole artefact (:mod:`squeezelab.outputs`): :func:`publish_figure` draws it
+into a temporary file beside its final name and publishes it whole, refusing to replace an
+existing file without ``overwrite`` or to write over (or into) an input.  The format is the
+final name's suffix (PNG without one), never the temporary's.
 """
 
 from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
@@ -44,11 +49,44 @@ def _figure(width: float, height: float) -> Any:
     return fig
 
 
-def _save(fig: Any, out: str | Path, dpi: int = 120) -> Path:
+def figure_format(out: str | Path) -> str:
+    """The image format a figure named ``out`` is written in: its suffix, PNG without one.
+    Raises ValueError (one line, naming the formats there are) for a suffix matplotlib cannot write."""
+    fmt = Path(out).suffix[1:].lower() or "png"
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+    except ImportError:
+        return fmt                     # drawing will say how to install matplotlib
+    known = FigureCanvasAgg.get_supported_filetypes()
+    if fmt not in known:
+        raise ValueError(f"{out}: matplotlib cannot write .{fmt} figures (use one of "
+                         f"{', '.join('.' + k for k in sorted(known))})")
+    return fmt
+
+
+def _save(fig: Any, out: str | Path, dpi: int = 120, fmt: str | None = None) -> Path:
+    """Write ``fig`` to ``out`` as it is (the caller publishes it, see :func:`publish_figure`)."""
     out = Path(out)
-    if out.parent and not out.parent.exists():
-        out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=dpi)
+    fig.savefig(out, dpi=dpi, format=fmt or figure_format(out))
+    return out
+
+
+def publish_figure(draw: Callable[[Path, str], Any], out: str | Path, *, overwrite: bool = False,
+                   inputs: Iterable[str | Path] = (), flag: str = "--out") -> Path:
+    """``draw(tmp, fmt)`` writes the figure to a temporary file beside ``out``; it is published
+    as ``out`` only when drawn whole (:func:`squeezelab.outputs.publish_file`: locked, refused
+    when ``out`` exists without ``overwrite`` or is an input).  A failed write (a full disk, a
+    read-only folder) is one :class:`squeezelab.outputs.OutputWriteError` naming ``out``, and
+    nothing is left under ``out``."""
+    from squeezelab.outputs import publish_file, write_error
+
+    out = Path(out)
+    fmt = figure_format(out)
+    with publish_file(out, overwrite=overwrite, inputs=inputs, flag=flag) as tmp:
+        try:
+            draw(tmp, fmt)
+        except OSError as e:
+            raise write_error(out, e) from None
     return out
 
 
@@ -58,9 +96,9 @@ def _colour(i: int) -> str:
 
 
 def score_histograms(report: ScoreReport, out: str | Path, width: float = BIN_WIDTH_PA,
-                     cap: float = BIN_CAP_PA) -> Path:
-    """Draw :func:`histogram_figure` and write it to ``out`` (PNG); returns ``out``."""
-    return _save(histogram_figure(report, width, cap), out)
+                     cap: float = BIN_CAP_PA, fmt: str | None = None) -> Path:
+    """Draw :func:`histogram_figure` and write it to ``out`` (``fmt``, else by its suffix); returns ``out``."""
+    return _save(histogram_figure(report, width, cap), out, fmt=fmt)
 
 
 def histogram_figure(report: ScoreReport, width: float = BIN_WIDTH_PA, cap: float = BIN_CAP_PA) -> Any:
@@ -112,9 +150,9 @@ def histogram_figure(report: ScoreReport, width: float = BIN_WIDTH_PA, cap: floa
     return fig
 
 
-def trial_figure(path: str | Path, out: str | Path, discard: float = DISCARD_S) -> Path:
-    """Draw :func:`trial_plot` and write it to ``out`` (PNG); returns ``out``."""
-    return _save(trial_plot(path, discard), out)
+def trial_figure(path: str | Path, out: str | Path, discard: float = DISCARD_S, fmt: str | None = None) -> Path:
+    """Draw :func:`trial_plot` and write it to ``out`` (``fmt``, else by its suffix); returns ``out``."""
+    return _save(trial_plot(path, discard), out, fmt=fmt)
 
 
 def trial_plot(path: str | Path, discard: float = DISCARD_S) -> Any:

@@ -36,6 +36,14 @@ for a 2-core CPU) and ``paper`` (340x480 images and a training budget equivalent
 1.5 h on an RTX 4080, :data:`PAPER_TRAIN_STEPS`; needs a GPU).  :class:`SeedStudies` runs one
 whole study per seed in ``DIR/seed-<s>/`` and writes ``DIR/report.md`` over the seeds.
 
+Outputs (:mod:`squeezelab.outputs`): the command that drives a study holds ``DIR``'s lock
+(``.DIR.lock`` beside it, :func:`lock_study`) for the whole run -- a second ``reproduce`` into
+``DIR`` is refused, exit 2, naming the holder -- and alone writes ``DIR/study.json``, whole or
+not at all.  Whoever writes a stage folder locks it: a collection stage's dataset lock
+(``DIR/<stage>/.lock``, which :meth:`Study._fresh` also takes before removing an unfinished
+stage), the training's lock on its checkpoint folder, ``gen_<preset>``'s ``.gen_<preset>.lock``.
+The report and its figures are replaced atomically (a temporary beside each, renamed over it).
+
 The result is reported as measured.  The simulator was calibrated on the
 demonstrations (PI, constant speed, teleop, manual) before any policy was
 trained; nothing here adjusts anything after seeing the policies' scores.
@@ -62,6 +70,10 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from squeezelab import __version__, paper
 from squeezelab.clock import utc_timestamp
 from squeezelab.config import Config
+from squeezelab.outputs import (
+    OutputBusy, OutputLock, OutputRefused, OutputWriteError, atomic_write_text, lock_output, make_dir,
+    try_lock_inner, write_error,
+)
 
 
 @dataclass(frozen=True)
@@ -209,6 +221,22 @@ class StudyError(ValueError):
     """A study folder that cannot be continued (unreadable study.json), or a stage that failed; one line."""
 
 
+def lock_study(out: Path) -> OutputLock:
+    """Take a study folder's lock (``.OUT.lock`` beside it) for this process: :class:`OutputBusy`,
+    naming the holder, when another ``reproduce`` drives it."""
+    return lock_output(out, what="reproduce")
+
+
+def _clean_leftovers(folder: Path) -> None:
+    """Under the study's lock: the temporaries a killed run left (study.json's, the report's)."""
+    for pattern in (".study.json.*.tmp", ".report.md.*.tmp", "figures/.*.partial*"):
+        for p in folder.glob(pattern):
+            try:
+                p.unlink()
+            except OSError:
+                pass
+
+
 def stage_failure(stage: str, error: Exception, folder: Path) -> StudyError:
     """The one line for a stage that raised ``error``.
 
@@ -223,11 +251,11 @@ def stage_failure(stage: str, error: Exception, folder: Path) -> StudyError:
     where = folder / f"{stage}.error.txt"
     text = "".join(traceback.format_exception(type(error), error, error.__traceback__))
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        where.write_text(f"{utc_timestamp()} {stage}\n{text}", encoding="utf-8")
+        make_dir(folder)
+        atomic_write_text(where, f"{utc_timestamp()} {stage}\n{text}")
         told = f"traceback in {where}"
-    except OSError as e:
-        told = f"its traceback could not be written to {where} ({e.strerror or e})"
+    except (OutputWriteError, OutputRefused) as e:
+        told = f"its traceback could not be written ({e})"
     first = (str(error).splitlines() or [""])[0][:300]
     return StudyError(f"{stage} failed: {type(error).__name__}: {first} ({told}); finished stages are kept, "
                       "run the same command to continue")
@@ -246,7 +274,7 @@ class Study:
     """Runs the stages, keeps ``study.json`` up to date, and shows the progress."""
 
     def __init__(self, cfg: Config, out: Path, plan: StudyPlan, seed: int, console: Console,
-                 quiet: bool = False, device: str = "cpu") -> None:
+                 quiet: bool = False, device: str = "cpu", lock: OutputLock | None = None) -> None:
         self.cfg = cfg
         self.out = Path(out)
         self.plan = plan
@@ -254,6 +282,8 @@ class Study:
         self.console = console
         self.quiet = quiet
         self.device = device
+        #: OUT's lock when the caller already holds it (the CLI); else :meth:`run` takes it
+        self.lock = lock
         self.state_path = self.out / "study.json"
         self.records: dict[str, StageRecord] = {}
         self._load()
@@ -337,12 +367,11 @@ class Study:
                 raise StudyError(f"{self.state_path}: unreadable study state ({e}); move it away to start over") from None
 
     def _save(self) -> None:
-        self.out.mkdir(parents=True, exist_ok=True)
+        """study.json, whole or not at all; only the run holding the study's lock gets here."""
+        make_dir(self.out)
         data = {"software_version": __version__, "seed": self.seed, "plan": asdict(self.plan), "device": self.device,
                 "updated": utc_timestamp(), "stages": {k: asdict(v) for k, v in self.records.items()}}
-        tmp = self.state_path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(data, indent=1), encoding="utf-8")
-        tmp.replace(self.state_path)
+        atomic_write_text(self.state_path, json.dumps(data, indent=1))
 
     def params(self, stage: str) -> str:
         """What a stage depends on (its inputs and sizes); a change redoes it and what follows.
@@ -445,6 +474,17 @@ class Study:
         }[stage]
 
     def run(self, only: list[str] | None = None) -> Path:
+        """Run every stage not done yet, holding the study folder's lock (taken here unless the caller
+        holds it); returns the report's path."""
+        own = lock_study(self.out) if self.lock is None or not self.lock.held else None
+        try:
+            _clean_leftovers(self.out)
+            return self._run(only)
+        finally:
+            if own is not None:
+                own.release()
+
+    def _run(self, only: list[str] | None) -> Path:
         stages = [s for s in self.stages if only is None or s in only]
         todo = [s for s in stages if not self.is_done(s)]
         total = sum(self.estimate_s(s) for s in stages)
@@ -468,8 +508,8 @@ class Study:
                 t0 = time.perf_counter()
                 try:
                     summary = self._stage_function(stage)(tick)
-                except StudyError:
-                    raise
+                except (StudyError, OutputBusy, OutputRefused, OutputWriteError):
+                    raise                 # already one line naming the path
                 except Exception as e:  # noqa: BLE001 - one line naming the stage, the traceback kept
                     raise stage_failure(stage, e, self.out) from e
                 self.mark(stage, time.perf_counter() - t0, summary or {})
@@ -497,10 +537,21 @@ class Study:
 
     # ------------------------------------------------------------------ collection stages
     def _fresh(self, stage: str) -> Path:
-        """A stage that did not finish starts again from an empty folder."""
+        """A stage that did not finish starts again from an empty folder -- never one another run is
+        writing: the folder's own dataset lock is taken before it is removed (:class:`OutputBusy`)."""
         d = self.folder(stage)
         if d.exists():
-            shutil.rmtree(d)
+            inner = try_lock_inner(d) if d.is_dir() else None
+            try:
+                if d.is_dir() and not d.is_symlink():
+                    shutil.rmtree(d)
+                else:
+                    d.unlink()
+            except OSError as e:
+                raise write_error(d, e, "cannot remove the unfinished stage") from None
+            finally:
+                if inner is not None:
+                    inner.release()
         return d
 
     def _collect(self, stage: str, agent_name: str, trials: int | None, bottles: int | None, seed: int,
@@ -665,18 +716,21 @@ class Study:
         from squeezelab.config import with_bottle_preset
         from squeezelab.tune import generalisation
 
-        out = self._fresh(stage)
-        cfg = self.cfg.model_copy(deep=True)
-        cfg.seed = self.stage_seed(6)                 # the same draws on every preset
-        ckpts = {"PI": self.checkpoint("pi"), "Teleop": self.checkpoint("teleop")}
-        tick(0.05)
-        rows = generalisation(cfg, [preset], ckpts, tuned=True, trials=self.plan.preset_trials, out=out,
-                              device=self.device, console=self.console,
-                              configure=lambda name: with_bottle_preset(cfg, name))
-        not_run = [r for r in rows if "not run" in str(r.get("note", ""))]
-        if not_run:
-            raise StudyError(f"{stage}: {not_run[0]['agent']} {not_run[0]['note']}")
-        (out / "rows.json").write_text(json.dumps(rows, indent=1), encoding="utf-8")
+        out = self.folder(stage)
+        with lock_output(out, what="reproduce stage"):      # as `generalise --out` there would
+            self._fresh(stage)
+            cfg = self.cfg.model_copy(deep=True)
+            cfg.seed = self.stage_seed(6)                 # the same draws on every preset
+            ckpts = {"PI": self.checkpoint("pi"), "Teleop": self.checkpoint("teleop")}
+            tick(0.05)
+            rows = generalisation(cfg, [preset], ckpts, tuned=True, trials=self.plan.preset_trials, out=out,
+                                  device=self.device, console=self.console,
+                                  configure=lambda name: with_bottle_preset(cfg, name))
+            not_run = [r for r in rows if "not run" in str(r.get("note", ""))]
+            if not_run:
+                raise StudyError(f"{stage}: {not_run[0]['agent']} {not_run[0]['note']}")
+            make_dir(out)
+            atomic_write_text(out / "rows.json", json.dumps(rows, indent=1))
         return {r["agent"].replace(" ", "_"): f"{r['sigma_mean']:.0f}±{r['sigma_sd']:.0f} Pa "
                 f"{r['on_scale']}/{r['trials']} scale" for r in rows if isinstance(r.get("sigma_mean"), float)}
 
@@ -752,9 +806,10 @@ class SeedStudies:
     ``DIR/report.md`` over the seeds (:func:`squeezelab.reproduce_report.write_seeds_report`)."""
 
     def __init__(self, cfg: Config, out: Path, plan: StudyPlan, seeds: list[int], console: Console,
-                 quiet: bool = False, device: str = "cpu") -> None:
+                 quiet: bool = False, device: str = "cpu", lock: OutputLock | None = None) -> None:
         self.cfg = cfg
         self.out = Path(out)
+        self.lock = lock
         self.plan = plan
         self.seeds = list(seeds)
         self.console = console
@@ -763,13 +818,21 @@ class SeedStudies:
                         for s in self.seeds]
 
     def run(self) -> Path:
+        """Every seed's study (each locking its own folder as it runs), then the report over them,
+        holding OUT's lock throughout (taken here unless the caller holds it)."""
         from squeezelab.reproduce_report import write_seeds_report
 
-        for i, study in enumerate(self.studies):
-            self.console.print(f"[bold]seed {study.seed}[/] ({i + 1} of {len(self.studies)}): {study.out}",
-                               highlight=False)
-            study.run()
-        return write_seeds_report(self)
+        own = lock_study(self.out) if self.lock is None or not self.lock.held else None
+        try:
+            _clean_leftovers(self.out)
+            for i, study in enumerate(self.studies):
+                self.console.print(f"[bold]seed {study.seed}[/] ({i + 1} of {len(self.studies)}): {study.out}",
+                                   highlight=False)
+                study.run()
+            return write_seeds_report(self)
+        finally:
+            if own is not None:
+                own.release()
 
 
 def probe_step_s(cfg: Config, device: str, steps: int = 3) -> float:

@@ -8,17 +8,20 @@ it takes any object with the few attributes of :class:`StudyLike`.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import math
+import os
 from pathlib import Path
-from typing import Any, Mapping, Protocol
+from typing import Any, Iterator, Mapping, Protocol
 
 import numpy as np
 
 from squeezelab import __version__, paper
 from squeezelab.config import Config
 from squeezelab.episodes import list_episodes
+from squeezelab.outputs import atomic_write_text, make_dir, write_error
 from squeezelab.scoring import (
     ScoreReport, auc_better, bootstrap_auc, build_report, gaussian_p_better, score_paths, seeds_auc,
 )
@@ -103,10 +106,34 @@ def _pm(a: np.ndarray) -> str:
     return f"{a.mean():.0f} ± {sd:.0f}"
 
 
+@contextlib.contextmanager
+def _replacing(path: Path) -> Iterator[Path]:
+    """A temporary beside ``path`` with its suffix (matplotlib picks the format by it) that replaces
+    ``path`` when the block ends without an error and wrote it; else it is removed.  The report's
+    files are the study's to replace: the run that writes them holds the study folder's lock."""
+    path = Path(path)
+    make_dir(path.parent)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.partial{path.suffix}")
+    try:
+        yield tmp
+        if tmp.exists():
+            fd = os.open(tmp, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            os.replace(tmp, path)
+    except OSError as e:
+        raise write_error(path, e) from None
+    finally:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+
+
 def write_report(study: StudyLike) -> Path:
     out = study.out
     figs = out / "figures"
-    figs.mkdir(parents=True, exist_ok=True)
+    make_dir(figs)
     data, scored = _score_stages(study)
     discard = scored.discard_s if scored is not None else paper.DISCARD_S
 
@@ -195,7 +222,7 @@ def write_report(study: StudyLike) -> Path:
 def _write(lines: list[str], cfg: Config, path: Path) -> Path:
     """A report's last part, the effective config (folded), and the file itself."""
     lines += ["<details><summary>effective config</summary>\n\n```toml", cfg.to_toml().rstrip(), "```\n</details>\n"]
-    path.write_text("\n".join(lines), encoding="utf-8")
+    atomic_write_text(path, "\n".join(lines))
     return path
 
 
@@ -211,16 +238,19 @@ def _figures(study: StudyLike, data: dict[str, dict[str, Any]], scored: ScoreRep
             # the same scored trials, grouped by agent: one panel per paper dataset, with its figures
             report = build_report(scored.trials, scored.left_out, by="agent", discard=scored.discard_s,
                                   reference="paper")
-            score_histograms(report, figs / "histograms.png")
+            with _replacing(figs / "histograms.png") as tmp:
+                score_histograms(report, tmp)
             made.append(("score histograms (25 Pa bins, > 400 gathered)", "figures/histograms.png"))
         pi = data["pi"]
         if len(pi["scores"]):
             typical = pi["paths"][int(np.argsort(pi["scores"])[len(pi["scores"]) // 2])]
-            trial_figure(typical, figs / "pi_trial.png")
+            with _replacing(figs / "pi_trial.png") as tmp:
+                trial_figure(typical, tmp)
             made.append((f"a typical PI trial ({typical.name})", "figures/pi_trial.png"))
         const = list_episodes(study.folder("constant")) if study.folder("constant").exists() else []
         if const:
-            trial_figure(const[0], figs / "constant_trial.png")
+            with _replacing(figs / "constant_trial.png") as tmp:
+                trial_figure(const[0], tmp)
             made.append((f"constant {study.plan.constant_speed:g} mm/s from the start: the pressure drifts",
                          "figures/constant_trial.png"))
     except PlotsUnavailable:
@@ -368,9 +398,11 @@ def _budget_figure(curve: list[tuple[int, float, float, float, float, float]], p
     bx.set_ylabel("P[Π_PI better]")
     bx.legend(fontsize=7)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        with _replacing(path) as tmp:
+            fig.savefig(tmp, dpi=110)
+    finally:
+        plt.close(fig)
     return True
 
 
@@ -382,7 +414,9 @@ def _rollout_section(study: Any, figs: Path) -> str:
     folders = {k: study.folder(k) for k in ("pi", "teleop", "eval_pi", "eval_teleop")}
     analysis = analyse_rollouts(folders)
     text = rollout_section(analysis)
-    if rollout_figure(analysis, figs / "rollouts.png"):
+    with _replacing(figs / "rollouts.png") as tmp:
+        drawn = rollout_figure(analysis, tmp)
+    if drawn:
         text += "\n![mean pressure and move from low and from high starts](figures/rollouts.png)\n"
     return text + "\n"
 
@@ -392,7 +426,7 @@ def write_seeds_report(runner: SeedsLike) -> Path:
     interval for seed and trial variance (:func:`squeezelab.scoring.seeds_auc`), the budget curve."""
     out = runner.out
     figs = out / "figures"
-    figs.mkdir(parents=True, exist_ok=True)
+    make_dir(figs)
     studies = runner.studies
     lines: list[str] = []
     w = lines.append

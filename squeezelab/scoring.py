@@ -13,7 +13,10 @@ Per trial (:func:`score_trial`)
     discard window (2 s by default; :func:`squeezelab.metrics.sigma`).  The flow
     rate (g/s) and RMSE (g) of a least-squares line through the scale readings
     over the same window (:func:`squeezelab.metrics.scale_fit`).  Duration (the
-    last ``/time``) and the stop reason.
+    last ``/time``) and the stop reason.  Pressure samples that are not finite
+    (NaN, a dropped reading) are left out of σ, never silently: the trial keeps
+    their count (``nonfinite_samples``, ``nonfinite_in_window``) and
+    :meth:`ScoreReport.notes` says, per trial, how many there were.
 
 Trials left out (:class:`LeftOut`), each with its path, one of
 :data:`LEFT_OUT_REASONS` and a detail
@@ -113,6 +116,8 @@ class TrialScore:
     scale_readings: int     # scale readings in the window
     duration_s: float
     stop_reason: str
+    nonfinite_samples: int = 0      # pressure samples that are NaN or infinite, in the whole trial
+    nonfinite_in_window: int = 0    # ... of them at t >= discard: left out of σ
 
     def group(self, by: GroupBy) -> str:
         return group_key(self.agent, self.trained_on, self.dataset, by)
@@ -120,6 +125,16 @@ class TrialScore:
     @property
     def reference(self) -> str | None:
         return reference_key(self.agent, self.trained_on)
+
+    def note(self) -> str | None:
+        """One line when the trial's pressure series has non-finite samples (else None)."""
+        if not self.nonfinite_samples:
+            return None
+        total = self.samples + self.nonfinite_in_window
+        where = (f"{self.nonfinite_in_window} of the {total} in the scored window, left out of σ "
+                 f"(σ is over the {self.samples} finite ones)" if self.nonfinite_in_window
+                 else "none in the scored window")
+        return (f"{self.path}: {self.nonfinite_samples} pressure sample(s) are NaN or infinite; {where}")
 
 
 @dataclass(frozen=True)
@@ -215,12 +230,14 @@ def score_trial(path: str | Path, discard: float = DISCARD_S, dataset: str | Non
         return LeftOut(str(path), ds, "unreadable",
                        f"{n_valid} finite /{PRESSURE} value(s) after {discard:g} s of /{TIME}", agent, trained_on)
     fit = scale_fit(ep.scale_time, ep.scale_weight, discard)
+    bad = ~np.isfinite(p)
     return TrialScore(
         path=str(path), dataset=ds, agent=agent, trained_on=trained_on,
         trial=_opt_int(ep.attrs.get("trial")), bottle=_opt_int(ep.attrs.get("bottle")),
         sigma_pa=sigma(t, p, discard), samples=n_valid,
         flow_g_s=fit.slope, rmse_g=fit.rmse, scale_readings=fit.n,
         duration_s=duration, stop_reason=stop,
+        nonfinite_samples=int(bad.sum()), nonfinite_in_window=int((bad & in_window).sum()),
     )
 
 
@@ -512,6 +529,10 @@ class ScoreReport:
     def scores_of(self, key: str) -> np.ndarray:
         return np.array([t.sigma_pa for t in self.trials if t.group(self.by) == key])
 
+    def notes(self) -> list[str]:
+        """One line per scored trial with something to say (non-finite pressure samples)."""
+        return [n for n in (t.note() for t in self.trials) if n]
+
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dict (NaN and infinities become None)."""
         d = {
@@ -529,6 +550,7 @@ class ScoreReport:
             "trials": [{**asdict(t), "group": t.group(self.by)} for t in self.trials],
             "left_out": [{**asdict(x), "group": x.group(self.by)} for x in self.left_out],
             "problems": [asdict(p) for p in self.problems],
+            "notes": self.notes(),
             "paper": {k: asdict(v) for k, v in PAPER.items()} if self.reference else None,
         }
         return _clean(d)

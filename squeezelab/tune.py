@@ -1190,14 +1190,21 @@ def _refill_for_flow(cfg: Config, ident: Identification, result: TuneResult, s: 
                            f"the scale): kept at {thr0:g} Pa")
 
 
+def config_text(cfg: Config, header: str = "") -> str:
+    """``cfg`` as the text of a rig config that loads with ``--config``, ``header`` (comments) first."""
+    return (header + "\n" if header else "") + cfg.to_toml()
+
+
 def write_config(cfg: Config, path: Path, header: str = "") -> None:
-    """Write ``cfg`` as a rig config that loads with ``--config`` (atomic rename)."""
+    """Write ``cfg`` as a rig config that loads with ``--config``, whole or not at all (a temporary
+    beside it, fsync, rename; :func:`squeezelab.outputs.atomic_write_text`).  ``squeezelab tune
+    --out`` publishes through :func:`squeezelab.outputs.publish_file` instead (locked, no
+    replacing without ``--overwrite``); this is for callers that own ``path``."""
+    from squeezelab.outputs import atomic_write_text, make_dir
+
     path = Path(path)
-    text = (header + "\n" if header else "") + cfg.to_toml()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(path)
+    make_dir(path.parent)
+    atomic_write_text(path, config_text(cfg, header))
 
 
 # ---------------------------------------------------------------------------

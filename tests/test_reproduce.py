@@ -274,3 +274,109 @@ def test_a_failing_stage_ends_in_one_line_naming_it(tmp_path, capsys, monkeypatc
     assert code == 1 and "manual: pi: no complete trial" in text and "failed:" not in text
     assert not Study(tiny_cfg(), out, TINY_PLAN, seed=0, console=Console(file=open(tmp_path / "log", "w")),
                      quiet=True).is_done("manual")
+
+
+# ---------------------------------------------------------------------------
+# One driver per study folder; study.json and the report whole or not at all
+# ---------------------------------------------------------------------------
+
+
+def _holder(code: str):
+    """A child process that runs ``code`` (taking a lock), says so, and waits until killed."""
+    import os
+    import subprocess
+    import sys
+    import textwrap
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(repo), os.environ.get("PYTHONPATH", "")])}
+    p = subprocess.Popen([sys.executable, "-c", textwrap.dedent(code) + "\nimport sys\nprint('held', flush=True)\n"
+                          "sys.stdin.read()\n"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+    assert p.stdout.readline().strip() == "held"
+    return p
+
+
+def _all_stages_instant(monkeypatch):
+    def instant(self, stage):
+        return lambda tick: {"ran": stage}
+    monkeypatch.setattr(Study, "_stage_function", instant)
+
+
+def test_a_second_reproduce_into_the_same_folder_is_refused_naming_the_holder(tmp_path, capsys, monkeypatch):
+    from squeezelab.cli import main
+
+    _all_stages_instant(monkeypatch)
+    out = tmp_path / "s"
+    holder = _holder(f"from squeezelab.reproduce import lock_study\nlock = lock_study({str(out)!r})")
+    try:
+        code = main(["reproduce", "--profile", "quick", "--out", str(out)])
+    finally:
+        holder.kill()
+        holder.wait(10)
+    err = " ".join(capsys.readouterr().err.split())
+    assert code == 2 and "being written by another reproduce" in err and f"pid {holder.pid}" in err
+    assert not (out / "study.json").exists()
+    # the holder gone, the same command runs (and a Study run alone takes the lock itself)
+    assert main(["reproduce", "--profile", "quick", "--out", str(out)]) == 0
+    state = json.loads((out / "study.json").read_text())
+    assert all(r["done"] for r in state["stages"].values())
+
+
+def test_study_json_is_replaced_whole_and_a_killed_runs_temporaries_are_cleaned(tmp_path, monkeypatch):
+    _all_stages_instant(monkeypatch)
+    out = tmp_path / "s"
+    (out / "figures").mkdir(parents=True)
+    (out / ".study.json.4242.tmp").write_text('{"half')                        # a run killed while saving
+    (out / "figures" / ".histograms.png.4242.partial.png").write_bytes(b"half")
+    console = Console(file=open(tmp_path / "log.txt", "w"))
+    saved: list[str] = []
+    import squeezelab.reproduce as rep
+    real = rep.atomic_write_text
+    monkeypatch.setattr(rep, "atomic_write_text", lambda p, t: (saved.append(str(p)), real(p, t)))
+    Study(tiny_cfg(), out, TINY_PLAN, seed=0, console=console, quiet=True).run()
+    assert saved.count(str(out / "study.json")) == len(STAGES)                # every save atomic
+    assert sorted(p.name for p in out.iterdir()) == ["figures", "study.json"]
+    assert list((out / "figures").iterdir()) == []
+    assert set(json.loads((out / "study.json").read_text())["stages"]) == set(STAGES)
+
+
+def test_an_unfinished_stage_that_another_run_writes_is_not_removed(tmp_path):
+    from squeezelab.outputs import OutputBusy
+
+    out = tmp_path / "s"
+    manual = out / "manual"
+    manual.mkdir(parents=True)
+    (manual / "episode_0000.hdf5").write_bytes(b"someone's trial")
+    holder = _holder(f"""
+        import fcntl, os
+        fd = os.open({str(manual / '.lock')!r}, os.O_RDWR | os.O_CREAT)
+        fcntl.flock(fd, fcntl.LOCK_EX)
+    """)
+    try:
+        study = Study(tiny_cfg(), out, TINY_PLAN, seed=0, console=Console(file=open(tmp_path / "log", "w")),
+                      quiet=True)
+        with pytest.raises(OutputBusy, match="manual is being written"):
+            study.run(only=["manual"])
+    finally:
+        holder.kill()
+        holder.wait(10)
+    assert (manual / "episode_0000.hdf5").read_bytes() == b"someone's trial"
+    assert not study.is_done("manual")
+
+
+def test_a_report_figure_is_replaced_whole_or_left_as_it_was(tmp_path):
+    from squeezelab.reproduce_report import _replacing
+
+    fig = tmp_path / "figures" / "histograms.png"
+    fig.parent.mkdir()
+    fig.write_bytes(b"the last report's figure")
+    with pytest.raises(RuntimeError):
+        with _replacing(fig) as tmp:
+            assert tmp.suffix == ".png" and tmp.parent == fig.parent
+            tmp.write_bytes(b"half")
+            raise RuntimeError("drawing failed")
+    assert fig.read_bytes() == b"the last report's figure" and sorted(fig.parent.iterdir()) == [fig]
+    with _replacing(fig) as tmp:
+        tmp.write_bytes(b"new")
+    assert fig.read_bytes() == b"new" and sorted(fig.parent.iterdir()) == [fig]

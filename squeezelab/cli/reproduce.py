@@ -94,19 +94,20 @@ def reproduce(
                       f"({cfg.agents.act.val_every}), so each budget's best checkpoint is what a run of that length "
                       "keeps (--set agents.act.val_every=N)")
         raise typer.Exit(2)
-    from squeezelab.dataset import Dataset, describe_command
-    from squeezelab.reproduce import StudyError
+    from squeezelab.reproduce import StudyError, lock_study
     from squeezelab.training.act import TrainError
     from squeezelab.training.data import DatasetError
 
-    # One study per folder at a time (each stage's dataset is locked again while it is written).
-    lock = Dataset.open(out, describe_command())
+    # One study per folder at a time: this command holds OUT's lock for the whole run (a second
+    # reproduce into OUT is refused, exit 2, naming the holder) and alone writes its study.json;
+    # each stage's folder is locked again by whoever writes it.
+    lock = lock_study(out)
     try:
         if seed_list is not None:
-            runner = SeedStudies(cfg, out, plan, seed_list, console, quiet=quiet, device=dev)
+            runner = SeedStudies(cfg, out, plan, seed_list, console, quiet=quiet, device=dev, lock=lock)
             first = runner.studies[0]
         else:
-            runner = first = Study(cfg, out, plan, seed, console, quiet=quiet, device=dev)
+            runner = first = Study(cfg, out, plan, seed, console, quiet=quiet, device=dev, lock=lock)
         problem = first.plan_problem()
         if problem:
             console.print(f"[red]error:[/] {problem}", highlight=False)
@@ -130,6 +131,6 @@ def reproduce(
         console.print(f"[red]error:[/] {e}", highlight=False)
         raise typer.Exit(1)
     finally:
-        lock.close()
+        lock.release()
     console.print(f"report: {report}")
     return 0

@@ -6,13 +6,22 @@ the beats-best shares as tables (or, with ``--json``, the same content as JSON
 on stdout and nothing else there), and optionally draws the paper's histograms.
 Bad files are listed with their path and reason and left out; the command fails
 (exit 1) only when nothing at all could be scored or a requested plot was not
-drawn.  ``plot`` draws one trial.
+drawn.  A trial whose pressure series holds NaN (or infinite) samples is scored
+over its finite ones, with a note naming the trial and the count.  ``plot`` draws
+one trial.
+
+A figure (``score --plot``, ``plot --out``) is one whole artefact
+(:mod:`squeezelab.outputs`): locked while the command runs, drawn under a temporary
+name beside its final one and published whole; an existing file is replaced only
+with ``--overwrite``; a figure over, inside or around an input is refused (exit 2);
+a full disk or a read-only folder is one line naming the file (exit 1).
 The computations live in :mod:`squeezelab.scoring`, the figures in
 :mod:`squeezelab.plots`; docs/scoring.md explains every number.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import sys
@@ -123,6 +132,22 @@ def _print_report(report: ScoreReport, brief: bool) -> None:
             console.print(f"  {x.path}: {x.reason}: {x.detail}", highlight=False, markup=False, soft_wrap=True)
     for p in report.problems:
         console.print(f"input {p.path}: {p.reason}", style="yellow", highlight=False, markup=False, soft_wrap=True)
+    _print_notes(report, console)
+
+
+def _print_notes(report: ScoreReport, where) -> None:
+    """The trials scored with something to say about them (NaN pressure samples left out of σ)."""
+    for line in report.notes():
+        where.print(f"note: {line}", style="yellow", highlight=False, markup=False, soft_wrap=True)
+
+
+def _figure_format(path: Path, flag: str) -> str:
+    from squeezelab.plots import figure_format
+
+    try:
+        return figure_format(path)
+    except ValueError as e:
+        raise typer.BadParameter(str(e), param_hint=flag) from None
 
 
 @app.command()
@@ -130,7 +155,10 @@ def score(
     dirs: list[Path] = typer.Argument(..., metavar="DIR...", help="dataset folders (or single trial files)",
                                       show_default=False),
     as_json: bool = typer.Option(False, "--json", help="write the results as JSON to stdout (nothing else there)"),
-    plot: Optional[Path] = typer.Option(None, "--plot", metavar="FILE.png", help="draw the paper's histograms to FILE.png"),
+    plot: Optional[Path] = typer.Option(None, "--plot", metavar="FILE.png",
+                                        help="draw the paper's histograms to FILE.png (format by suffix; not an existing "
+                                             "file without --overwrite, not inside an input)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing --plot file"),
     discard: float = typer.Option(DISCARD_S, "--discard", metavar="S", help="seconds of /time left out of every score",
                                   callback=_check_discard),
     by: str = typer.Option("agent", "--by", help="group trials by agent or by dataset folder"),
@@ -146,54 +174,64 @@ def score(
         raise typer.BadParameter("choose agent or dataset", param_hint="--by")
     if reference not in (None, "paper"):
         raise typer.BadParameter("the only reference is 'paper'", param_hint="--reference")
-    report = score_paths(dirs, discard=discard, by=by, reference=reference,  # type: ignore[arg-type]
-                         reps=bootstrap, seed=seed)
-    if as_json:
-        sys.stdout.write(json.dumps(report.to_dict(), indent=1, allow_nan=False) + "\n")
-        sys.stdout.flush()
-    else:
-        _print_report(report, brief)
-    if plot is not None and report.trials:
-        from squeezelab.plots import PlotsUnavailable, score_histograms
+    from squeezelab.outputs import check_not_input, publish_file, write_error
 
-        try:
-            out = score_histograms(report, plot)
-        except PlotsUnavailable as e:
-            # the table is printed; the figure that was asked for is not there: say so in the exit code
-            err_console.print(f"[red]--plot not drawn:[/] {escape(str(e))}", highlight=False)
-            raise typer.Exit(1)
-        except OSError as e:
-            err_console.print(f"[red]--plot failed:[/] cannot write {escape(str(plot))}: {escape(str(e))}", highlight=False)
-            raise typer.Exit(1)
+    if plot is not None:
+        check_not_input(plot, dirs, "--plot")       # first: "over a trial file" says more than its suffix
+    fmt = _figure_format(plot, "--plot") if plot is not None else None
+    # The figure's output is taken (locked, checked) before anything is scored, and held to the end.
+    target = (publish_file(plot, overwrite=overwrite, inputs=dirs, flag="--plot") if plot is not None
+              else contextlib.nullcontext(None))
+    with target as tmp:
+        report = score_paths(dirs, discard=discard, by=by, reference=reference,  # type: ignore[arg-type]
+                             reps=bootstrap, seed=seed)
+        if as_json:
+            sys.stdout.write(json.dumps(report.to_dict(), indent=1, allow_nan=False) + "\n")
+            sys.stdout.flush()
+            _print_notes(report, err_console)
         else:
-            (err_console if as_json else console).print(f"wrote {out}", highlight=False, markup=False, soft_wrap=True)
-    if not report.trials:
-        n = len(report.left_out)
-        err_console.print(f"[red]nothing could be scored[/] ({n} trial file(s) left out, "
-                          f"{len(report.problems)} input problem(s))", highlight=False)
-        raise typer.Exit(1)
+            _print_report(report, brief)
+        if not report.trials:
+            n = len(report.left_out)
+            err_console.print(f"[red]nothing could be scored[/] ({n} trial file(s) left out, "
+                              f"{len(report.problems)} input problem(s))", highlight=False)
+            raise typer.Exit(1)
+        if tmp is not None:
+            from squeezelab.plots import PlotsUnavailable, score_histograms
+
+            try:
+                score_histograms(report, tmp, fmt=fmt)
+            except PlotsUnavailable as e:
+                # the table is printed; the figure that was asked for is not there: say so in the exit code
+                err_console.print(f"[red]--plot not drawn:[/] {escape(str(e))}", highlight=False)
+                raise typer.Exit(1)
+            except OSError as e:
+                raise write_error(plot, e) from None
+    if plot is not None:
+        (err_console if as_json else console).print(f"wrote {plot}", highlight=False, markup=False, soft_wrap=True)
 
 
 @app.command("plot")
 def plot_trial(
     trial: Path = typer.Argument(..., metavar="TRIAL.h5", help="one trial file", show_default=False),
     out: Optional[Path] = typer.Option(None, "--out", "-o", metavar="FILE.png",
-                                       help="where to write the figure (default: ./<trial name>.png)"),
+                                       help="where to write the figure (default: ./<trial name>.png; format by "
+                                            "suffix; not an existing file without --overwrite)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing --out file"),
     discard: float = typer.Option(DISCARD_S, "--discard", metavar="S", help="seconds of /time shaded and left out",
                                   callback=_check_discard),
 ) -> None:
     """Draw one trial: pressure, gripper opening and scale weight against time, with σ and the scale's fit."""
-    from squeezelab.plots import PlotsUnavailable, trial_figure
+    from squeezelab.outputs import check_not_input
+    from squeezelab.plots import PlotsUnavailable, publish_figure, trial_figure
 
     target = out if out is not None else Path.cwd() / (trial.stem + ".png")
-    if target.resolve() == trial.resolve():
-        raise typer.BadParameter("the figure would overwrite the trial file", param_hint="--out")
+    check_not_input(target, [trial])
+    _figure_format(target, "--out")
     try:
-        written = trial_figure(trial, target, discard)
+        written = publish_figure(lambda tmp, fmt: trial_figure(trial, tmp, discard, fmt=fmt), target,
+                                 overwrite=overwrite, inputs=[trial])
     except PlotsUnavailable as e:
         err_console.print(str(e), style="red", markup=False, highlight=False)
-        raise typer.Exit(1)
-    except OSError as e:
-        err_console.print(f"[red]cannot write {escape(str(target))}:[/] {escape(str(e))}", highlight=False)
         raise typer.Exit(1)
     console.print(f"wrote {written}", highlight=False, markup=False, soft_wrap=True)

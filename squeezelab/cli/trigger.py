@@ -6,12 +6,22 @@ Present Position reads.  The two angles are written into the rig config's
 ``[rig.trigger]`` table as ``open_deg`` and ``closed_deg`` -- only those two
 values change; every other line of the file (comments, order, spacing) is
 kept as it was.
+
+Replacing the config is this command's normal output, so it has no ``--overwrite``: the file
+is locked (:func:`squeezelab.outputs.lock_output`, ``.NAME.lock`` beside it) from the moment
+it is read until the new one is in place, so a second calibration is refused (exit 2, naming
+the holder); the new text is written to a temporary beside it (same mode), synced, and renamed
+over it, so the config is always the old one or the new one, never half of each; and a file
+changed by someone else while the operator squeezed is not overwritten (nothing written,
+exit 2).  A full disk or a read-only folder is one line naming the file (exit 1).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
+import stat
 import statistics
 import sys
 import tempfile
@@ -94,15 +104,33 @@ def _measure(reader, samples: int) -> tuple[float, float]:
 
 
 def _write_atomically(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=str(path.parent))
+    """Replace ``path`` by ``text`` whole: a temporary beside it with the file's own mode (mkstemp
+    alone would make the config 0600), fsync, rename, fsync of the folder.  A symlink is followed
+    (the file it points at is replaced, the link stays).  An OSError is one line naming ``path``."""
+    from squeezelab.outputs import write_error
+
+    real = Path(os.path.realpath(path))
+    tmp = None
     try:
+        mode = stat.S_IMODE(os.stat(real).st_mode)
+        fd, tmp = tempfile.mkstemp(prefix=f".{real.name}.", suffix=".partial", dir=str(real.parent))
         with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+            os.fchmod(f.fileno(), mode)
             f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, real)
+        tmp = None
+        dfd = os.open(real.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError as e:
+        raise write_error(path, e) from None
+    finally:
+        if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
-        raise
 
 
 @app.command("calibrate-trigger")
@@ -110,9 +138,27 @@ def calibrate_trigger(
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="the rig config (TOML) to read and update"),
     samples: int = typer.Option(25, "--samples", min=1, max=1000, help="reads averaged (median) per position"),
 ) -> None:
-    """Measure the Gello trigger's released and squeezed angles; write open_deg/closed_deg into the config."""
+    """Measure the Gello trigger's released and squeezed angles; write open_deg/closed_deg into the config.
+
+    Replacing the config is this command's output (so there is no --overwrite): it is replaced whole
+    (a temporary beside it, same mode, renamed over it) and under its lock (.NAME.lock beside it) from
+    the first read to the rename; a second calibrate-trigger on the same file is refused (exit 2), and
+    a file edited meanwhile is left as it is (nothing written, exit 2)."""
+    from squeezelab.outputs import lock_output
+
     if config is None:
         raise ConfigError("calibrate-trigger writes into a rig config: give it with --config FILE")
+    real = Path(os.path.realpath(config))
+    with lock_output(real, what="calibrate-trigger"):
+        for left in real.parent.glob(f".{real.name}.*.partial"):      # a killed calibration's temporary
+            with contextlib.suppress(OSError):
+                left.unlink()
+        _calibrate(config, samples)
+
+
+def _calibrate(config: Path, samples: int) -> None:
+    from squeezelab.outputs import OutputRefused
+
     cfg = load_config(config)
     t = cfg.rig.trigger
     if not isinstance(t, GelloTriggerConfig):
@@ -140,6 +186,13 @@ def calibrate_trigger(
             f"the trigger hardly moved ({open_deg:.2f} deg released, {closed_deg:.2f} deg squeezed); nothing written",
             "squeeze all the way while pressing Enter the second time",
         )
+    try:
+        now = config.read_text(encoding="utf-8")
+    except OSError:
+        now = None
+    if now != text:
+        raise OutputRefused(f"{config} changed while the trigger was measured; nothing written (released "
+                            f"{open_deg:.2f} deg, squeezed {closed_deg:.2f} deg: run the calibration again)")
     _write_atomically(config, set_trigger_angles(text, open_deg, closed_deg, str(config)))
     check = load_config(config).rig.trigger
     assert isinstance(check, GelloTriggerConfig)

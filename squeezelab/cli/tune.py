@@ -1,8 +1,17 @@
 """``squeezelab tune``: identify the bottle, set the PI teacher, validate; ``squeezelab generalise``:
-σ per bottle preset for the PI teacher and trained policies."""
+σ per bottle preset for the PI teacher and trained policies.
+
+Their outputs follow :mod:`squeezelab.outputs`: ``tune --out`` (the tuned rig config) is one
+whole file, taken (locked, checked) before the tune starts and published only when it ends
+well, never over an existing file without ``--overwrite`` nor over an input (``--config``);
+``tune --keep`` is a folder of datasets, locked for the whole run and kept as written (a
+refused tune leaves its identification trial there to look at); ``generalise --out`` is one
+whole folder of trials, written aside and published at the end (``--overwrite`` replaces an
+existing one), never inside an input (``--config``, a checkpoint, a preset file)."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 from pathlib import Path
 from typing import Optional
@@ -21,12 +30,15 @@ def _f(x: float, fmt: str) -> str:
 @app.command()
 def tune(
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="rig config (TOML); default: the simulated rig"),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="write the rig config with the tuned values here"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="write the rig config with the tuned values here "
+                                       "(a new file, or --overwrite; never the --config file)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing --out file"),
     trials: Optional[int] = typer.Option(
         None, "--trials", "-n", min=0, help="validation: at most N trials (default: until the bottle is found empty); 0: none"),
     target_flow: float = typer.Option(1.2, "--target-flow", help="flow on the scale the setpoint aims for (g/s)"),
     compare: bool = typer.Option(False, "--compare", help="validate the current settings too, on the same draws"),
-    keep: Optional[Path] = typer.Option(None, "--keep", help="keep the identification and validation trials here"),
+    keep: Optional[Path] = typer.Option(None, "--keep", help="keep the identification and validation trials here "
+                                        "(locked while the tune runs; trials are added as collect adds them)"),
     seed: Optional[int] = typer.Option(None, "--seed", help="random seed (simulator, P_init draws)"),
     realtime: bool = typer.Option(False, "--realtime", help="pace the simulated rig at wall-clock speed"),
     refill_for_flow: bool = typer.Option(
@@ -38,32 +50,46 @@ def tune(
     """Identify the bottle at its working point (a relay test, ≤ 60 s), fit a model, set Kp, Ki, α
     (SIMC), the setpoint offset for the target flow and the grasp; validate; write the config."""
     from squeezelab.cli.collect import config_with_flags
-    from squeezelab.tune import TuneRefused, TuneSettings, write_config
+    from squeezelab.outputs import check_not_input, lock_output, make_dir, publish_file, write_error
+    from squeezelab.tune import TuneRefused, TuneSettings, config_text
     from squeezelab.tune import tune as run_tune
 
     if not (math.isfinite(target_flow) and target_flow > 0):
         raise typer.BadParameter("must be a flow > 0 g/s", param_hint="--target-flow")
     cfg = config_with_flags(config, seed, realtime, set_)
     s = TuneSettings(target_flow_g_s=target_flow, refill_for_flow=refill_for_flow)
-    try:
-        result = run_tune(cfg, settings=s, trials=trials, compare=compare, workdir=keep)
-    except TuneRefused as e:
-        err_console.print(f"[red]tune refused:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
-        raise typer.Exit(2) from None
-    console.print(settings_table(result))
-    console.print(model_lines(result), highlight=False)
-    if result.validation is not None:
-        console.print(validation_table(result))
-        for name, ok in result.checks(target_flow).items():
-            console.print(f"  {'[green]ok[/]' if ok else '[red]missed[/]'}  {escape(name)}", highlight=False)
+    inputs = [config] if config is not None else []
+    with contextlib.ExitStack() as held:
+        # Both outputs are taken before the rig moves: a busy, existing or input --out fails now, not in an hour.
+        tmp = held.enter_context(publish_file(out, overwrite=overwrite, inputs=inputs)) if out is not None else None
+        if keep is not None:
+            check_not_input(keep, inputs, "--keep")
+            make_dir(keep)
+            held.enter_context(lock_output(keep))
+        try:
+            result = run_tune(cfg, settings=s, trials=trials, compare=compare, workdir=keep)
+        except TuneRefused as e:
+            err_console.print(f"[red]tune refused:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
+            raise typer.Exit(2) from None
+        console.print(settings_table(result))
+        console.print(model_lines(result), highlight=False)
+        if result.validation is not None:
+            console.print(validation_table(result))
+            for name, ok in result.checks(target_flow).items():
+                console.print(f"  {'[green]ok[/]' if ok else '[red]missed[/]'}  {escape(name)}", highlight=False)
+        if tmp is not None:
+            i = result.ident
+            header = (f"# squeezelab tune on {cfg.source} (bottle {cfg.sim.bottle.preset!r}, seed {cfg.seed}):\n"
+                      f"# FOPDT K = {i.model.gain_pa_per_mm_s:.4g} Pa per mm/s, tau = {i.model.tau_s:.3g} s, "
+                      f"theta = {i.model.theta_s:.3f} s; SIMC tau_c = {i.gains['tauc_s']:.3f} s; "
+                      f"target flow {target_flow:g} g/s; settle {result.tuned.protocol.settle_s:g} s from the rest "
+                      f"pressure's drift after inverting (docs/tuning.md)")
+            try:
+                with open(tmp, "w", encoding="utf-8") as f:
+                    f.write(config_text(result.tuned, header))
+            except OSError as e:
+                raise write_error(out, e) from None
     if out is not None:
-        i = result.ident
-        header = (f"# squeezelab tune on {cfg.source} (bottle {cfg.sim.bottle.preset!r}, seed {cfg.seed}):\n"
-                  f"# FOPDT K = {i.model.gain_pa_per_mm_s:.4g} Pa per mm/s, tau = {i.model.tau_s:.3g} s, "
-                  f"theta = {i.model.theta_s:.3f} s; SIMC tau_c = {i.gains['tauc_s']:.3f} s; "
-                  f"target flow {target_flow:g} g/s; settle {result.tuned.protocol.settle_s:g} s from the rest "
-                  f"pressure's drift after inverting (docs/tuning.md)")
-        write_config(result.tuned, out, header)
         console.print(f"wrote {out} (use it as --config {out})", highlight=False)
     return 0
 
@@ -143,7 +169,9 @@ def generalise(
     trials: Optional[int] = typer.Option(
         None, "--trials", "-n", min=1, help="trials per preset and agent (default: one bottle, until empty)"),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="rig config (TOML); default: the simulated rig"),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="keep the trials here (one folder per preset and agent)"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="keep the trials here (one folder per preset and "
+                                       "agent), published when the run ends; a new folder, or --overwrite"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing --out folder"),
     seed: Optional[int] = typer.Option(None, "--seed"),
     device: str = typer.Option("cpu", "--device", help="cpu | cuda (policies)"),
     set_: list[str] = typer.Option([], "--set", help="override a config value: section.key=value (repeatable)"),
@@ -152,6 +180,7 @@ def generalise(
     in one table (the paper's future work: out-of-distribution bottles)."""
     from squeezelab.cli.collect import config_with_flags
     from squeezelab.config import load_config
+    from squeezelab.outputs import publish_folder
     from squeezelab.tune import generalisation
 
     names = [p.strip() for p in presets.split(",") if p.strip()]
@@ -170,9 +199,16 @@ def generalise(
         return load_config(config, overrides={"seed": seed} if seed is not None else {},
                            sets=[*set_, f"sim.bottle.preset={name}"])
 
-    rows = generalisation(base, names, ckpts, tuned=tuned, trials=trials, out=out, device=device, console=console,
-                          configure=configure)
-    console.print(generalisation_table(rows, base.seed))
+    inputs = [p for p in (config, *ckpts.values(), *(Path(n) for n in names if n.endswith(".toml"))) if p is not None]
+    # The trials go to a temporary folder beside --out, published whole when every preset has run.
+    target = (publish_folder(out, overwrite=overwrite, inputs=inputs) if out is not None
+              else contextlib.nullcontext(None))
+    with target as tmp:
+        rows = generalisation(base, names, ckpts, tuned=tuned, trials=trials, out=tmp, device=device,
+                              console=console, configure=configure)
+        console.print(generalisation_table(rows, base.seed))
+    if out is not None:
+        console.print(f"kept the trials in {out}", highlight=False)
     return 0
 
 

@@ -72,6 +72,9 @@ def _collect(cfg: Config, agent_name: str, out: Path, trials: int | None, bottle
 def run_calibration(cfg: Config, trials: int = paper.DATASETS[paper.PI].n, bottles: int = paper.TRAIN_BOTTLES,
                     out: Path | None = None,
                     console: Console | None = None, constant_trials: int = 3) -> CalibrationReport:
+    """Collect and measure.  The trials go to ``out`` (a temporary folder when None), which should be
+    new or empty: every trial file found there is measured (``sim calibrate --out`` hands it a fresh
+    folder that is published at the end, :func:`squeezelab.outputs.publish_folder`)."""
     with tempfile.TemporaryDirectory(prefix="squeezelab-calibrate-") as tmp:
         root = Path(out) if out is not None else Path(tmp)
         pi_dir = root / "pi"
