@@ -45,6 +45,7 @@ Example::
 from __future__ import annotations
 
 import json
+import os
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -154,18 +155,27 @@ def from_sklearn(poly: Any, ridge: Any, input_offset: Any = None, input_scale: A
 
 
 def save(path: str | Path, cal: MagTouchCalibration) -> Path:
-    """Write ``cal`` as ``.npz`` or ``.json`` (by suffix)."""
+    """Write ``cal`` as ``.npz`` or ``.json`` (by suffix), whole or not at all: written beside
+    ``path`` under a temporary name and renamed over it (a full disk never leaves a cut file)."""
     path = Path(path)
     d = cal.to_dict()
-    if path.suffix == ".json":
-        path.write_text(json.dumps(d, indent=1) + "\n", encoding="utf-8")
-    elif path.suffix == ".npz":
-        with path.open("wb") as f:
-            np.savez(f, format=np.array(FORMAT), version=np.array(VERSION), exponents=cal.exponents,
-                     coef=cal.coef, intercept=cal.intercept, input_offset=cal.input_offset,
-                     input_scale=cal.input_scale)
-    else:
+    if path.suffix not in (".json", ".npz"):
         raise CalibrationError(f"{path}: use a .npz or .json file name")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with tmp.open("wb") as f:
+            if path.suffix == ".json":
+                f.write((json.dumps(d, indent=1) + "\n").encode("utf-8"))
+            else:
+                np.savez(f, format=np.array(FORMAT), version=np.array(VERSION), exponents=cal.exponents,
+                         coef=cal.coef, intercept=cal.intercept, input_offset=cal.input_offset,
+                         input_scale=cal.input_scale)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return path
 
 

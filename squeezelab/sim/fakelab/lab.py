@@ -399,6 +399,7 @@ class FakeLab:
 
     def write_config(self) -> Path:
         from squeezelab.drivers import magtouch_calibration as mc
+        from squeezelab.outputs import atomic_write_text
 
         mc.save(self.calibration_path, mc.linear(FINGERTIP_GAIN))
         # The trigger's calibration belongs to the (lab's) trigger, not to one session: a config
@@ -494,7 +495,7 @@ driver = "sim"              # the lab has no person squeezing by hand (manual tr
 [sim.bottle]
 preset = "{preset}"
 """
-        self.config_path.write_text(text, encoding="utf-8")
+        atomic_write_text(self.config_path, text)      # whole or not at all (a full disk: one line)
         load_config(self.config_path)          # what it wrote must be a valid config
         return self.config_path
 
