@@ -159,10 +159,17 @@ def parse_seeds(text: str, base: int = 0) -> list[int]:
     if not values or any(v < 0 for v in values):
         raise ValueError(f"--seeds {text!r}: a count (3) or a comma-separated list of seeds (0,1,2)")
     if len(parts) == 1 and "," not in str(text):
-        return list(range(base, base + values[0]))
-    if len(set(values)) != len(values):
+        values = list(range(base, base + values[0]))
+    elif len(set(values)) != len(values):
         raise ValueError(f"--seeds {text!r}: a seed is given twice")
+    # each stage's seed is 10 * seed + offset (Study.stage_seed), a config seed (< 2**63)
+    if any(v < 0 or v > MAX_STUDY_SEED for v in values):
+        raise ValueError(f"--seeds {text!r} (from --seed {base}): a study seed is 0..{MAX_STUDY_SEED}")
     return values
+
+
+#: the largest study seed: its stages' seeds (``10 * seed + 9`` at most) stay config seeds (< 2**63)
+MAX_STUDY_SEED = (2**63 - 1 - 9) // 10
 
 
 def parse_budgets(text: str, profile: Profile) -> tuple[int, ...]:
@@ -278,6 +285,8 @@ class Study:
         self.cfg = cfg
         self.out = Path(out)
         self.plan = plan
+        if not 0 <= int(seed) <= MAX_STUDY_SEED:
+            raise StudyError(f"seed {seed}: a study seed is 0..{MAX_STUDY_SEED}")
         self.seed = seed
         self.console = console
         self.quiet = quiet

@@ -815,7 +815,7 @@ def tune_run_config(cfg: Config, s: TuneSettings) -> Config:
     data = cfg.model_dump()
     data["protocol"]["max_duration_s"] = min(s.duration_s, 60.0)
     data["protocol"]["s_max_g"] = s.s_max_g
-    out = Config.model_validate(data)
+    out = _validated(data)
     out._source = cfg.source
     return out
 
@@ -916,7 +916,7 @@ def tuned_config(cfg: Config, ident: Identification) -> Config:
         if cfg.agents.pi.setpoint_offset_pa > 0 else 1.0
     lo, hi = cfg.protocol.p_init_window_pa
     data["protocol"]["p_init_window_pa"] = [float(round(lo * k)), float(round(hi * k))]
-    out = Config.model_validate(data)
+    out = _validated(data)
     out._source = cfg.source
     return out
 
@@ -1103,7 +1103,7 @@ def rig_config_for_tune(cfg: Config) -> Config:
     """The rig without the camera (the experiment does not look; it costs time on the simulated rig)."""
     data = cfg.model_dump()
     data["rig"]["camera"] = {"driver": "none"}
-    out = Config.model_validate(data)
+    out = _validated(data)
     out._source = cfg.source
     return out
 
@@ -1176,7 +1176,7 @@ def _refill_for_flow(cfg: Config, ident: Identification, result: TuneResult, s: 
         return
     data = result.tuned.model_dump()
     data["protocol"]["empty_threshold_pa"] = float(round(h_min))
-    new_cfg = Config.model_validate(data)
+    new_cfg = _validated(data)
     new_cfg._source = cfg.source
     v = validate(rig_config_for_tune(new_cfg), root / "validate-refill", "tuned", trials, bottles, console)
     before, after = v0.summary(), v.summary()
@@ -1275,3 +1275,16 @@ def _policy_row(cfg: Config, preset: str, label: str, ckpt: Path, folder: Path, 
                    stops=[r.stop_reason for r in rs], complete=[r.complete for r in rs],
                    bottles_empty=outcome.status.bottles_done, sim_seconds=outcome.sim_seconds)
     return _row(preset, f"Π {label}", v, f"checkpoint {agent.checkpoint_id}")
+
+
+def _validated(data: dict) -> Config:
+    """The tuned config, validated: a tuned number outside its range (an offset rounded to 0)
+    is one line naming the key, not a traceback."""
+    from pydantic import ValidationError
+
+    from squeezelab.config import ConfigError, format_validation_error
+
+    try:
+        return Config.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(format_validation_error(e, "tuned config")) from None

@@ -41,7 +41,8 @@ def reproduce(
     """Collect manual, PI and teleop demonstrations, train ACT on PI and on teleop, evaluate both, score, report."""
     from squeezelab.config import load_config
     from squeezelab.reproduce import (PROFILES, SeedStudies, Study, StudyPlan, duration_estimate, format_duration,
-                                      parse_ablation, parse_budgets, parse_presets, parse_seeds, probe_step_s)
+                                      parse_ablation, parse_budgets, parse_presets, parse_seeds, probe_step_s,
+                                      MAX_STUDY_SEED)
 
     try:
         import torch  # noqa: F401
@@ -56,6 +57,8 @@ def reproduce(
     prof = PROFILES[profile]
     try:
         seed_list = parse_seeds(seeds, base=seed) if seeds is not None else None
+        if seed_list is None and not 0 <= seed <= MAX_STUDY_SEED:
+            raise ValueError(f"--seed {seed}: a study seed is 0..{MAX_STUDY_SEED}")
         budgets = parse_budgets(budget_curve, prof) if budget_curve is not None else ()
         presets = parse_presets(generalise) if generalise is not None else ()
         ablated = parse_ablation(ablate) if ablate is not None else ()
