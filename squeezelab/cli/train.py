@@ -1,7 +1,10 @@
 """``squeezelab train`` and ``squeezelab eval``: learn an ACT policy from trials, then run it.
 
 ``train`` reads trial folders written by ``collect`` and writes
-``CKPT_DIR/best.pt`` and ``CKPT_DIR/last.pt``; ``eval`` runs the collection
+``CKPT_DIR/best.pt`` and ``CKPT_DIR/last.pt`` (one training per folder at a time: a second
+is refused, exit 2, naming the first; a full disk or a read-only folder is one line, exit 1;
+Ctrl-C, SIGTERM and SIGHUP save ``last.pt`` and exit 0; ``--resume`` continues from
+``last.pt``, or from ``best.pt`` alone with a fresh optimiser); ``eval`` runs the collection
 protocol with the trained policy and writes the same trial files as
 ``collect`` (agent ``act``, with ``checkpoint_id``, ``checkpoint_path`` and
 ``trained_on`` attributes for scoring).  Both need the [act] extra (torch);
@@ -12,6 +15,7 @@ launch ``train`` with ``torchrun`` (docs/act.md).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import os
 import re
@@ -62,7 +66,7 @@ def train(
     device: str = typer.Option("cpu", "--device", help="cpu | cuda"),
     image_size: Optional[str] = typer.Option(None, "--image-size", help="model input HxW (default: the camera's)"),
     seed: Optional[int] = typer.Option(None, "--seed", help="split, initialisation and sampling seed"),
-    resume: bool = typer.Option(False, "--resume", help="continue from CKPT_DIR/last.pt"),
+    resume: bool = typer.Option(False, "--resume", help="continue from CKPT_DIR/last.pt (or best.pt alone)"),
     pretrained_backbone: Optional[Path] = typer.Option(
         None, "--pretrained-backbone", help="torchvision ResNet18 state dict file (never downloaded)"),
     precision: Optional[str] = typer.Option(None, "--precision", help="auto | fp32 | bf16 (default: auto)"),
@@ -70,7 +74,7 @@ def train(
     set_: list[str] = typer.Option([], "--set", help="override a config value, e.g. agents.act.lr=3e-5"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar; a line per validation"),
 ) -> int:
-    """Train an ACT policy (ResNet18 + CVAE transformer) on complete trials; Ctrl-C saves last.pt."""
+    """Train an ACT policy (ResNet18 + CVAE transformer) on complete trials; Ctrl-C, SIGTERM or SIGHUP saves last.pt."""
     from squeezelab.config import ACTConfig, ConfigError, load_config
 
     size = _parse_size(image_size)
@@ -108,9 +112,10 @@ def train(
     if int(os.environ.get("RANK", "0")) != 0:          # under torchrun only rank 0 reports
         return 0
     best = "—" if not math.isfinite(result.best_val_l1) else f"{result.best_val_l1:.4f} at step {result.best_step}"
-    console.print(f"{'stopped' if result.interrupted else 'done'}: step {result.step}, last loss "
-                  f"{result.last_loss:.4f}, best validation L1 {best}; {result.samples_per_s:.1f} samples/s; "
-                  f"checkpoints in {out}", highlight=False)
+    with contextlib.suppress(OSError):          # the terminal may be gone (SIGHUP): the checkpoints are saved
+        console.print(f"{'stopped' if result.interrupted else 'done'}: step {result.step}, last loss "
+                      f"{result.last_loss:.4f}, best validation L1 {best}; {result.samples_per_s:.1f} samples/s; "
+                      f"checkpoints in {out}", highlight=False)
     return 0
 
 

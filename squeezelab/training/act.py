@@ -14,9 +14,30 @@ What one run does:
    actually executes: zero latent), and ``last.pt`` every ``save_every`` steps
    and at the end (with the optimiser state, step, sampler and RNG state for
    ``--resume``);
-5. Ctrl-C (SIGINT) or SIGTERM stops at the end of the step in progress,
-   saves ``last.pt`` and returns normally; a second Ctrl-C aborts at once
-   (the files on disk stay whole: every write is atomic).
+5. Ctrl-C (SIGINT), SIGTERM or SIGHUP (a closed terminal) stops at the end of
+   the step in progress, saves ``last.pt`` and returns normally; a second
+   Ctrl-C aborts at once (the files on disk stay whole: every write is atomic).
+
+Checkpoints always resume:
+
+* **one writer per folder** -- the run holds ``OUT``'s lock
+  (:func:`squeezelab.outputs.lock_output`, ``PARENT/.NAME.lock``) from before it looks at
+  ``OUT`` to its last write; a second ``train --out OUT`` is refused (exit 2) naming the
+  holder.  Under ``torchrun`` rank 0 (the only writer) holds it.
+* **no best.pt without a last.pt** -- the first ``best.pt`` of a run is preceded by a
+  ``last.pt`` (with the defaults, ``val_every`` 250 < ``save_every`` 500, the first
+  best.pt would otherwise come 250 steps before any last.pt, and a run killed between
+  them could be neither resumed nor started afresh).
+* **--resume from either** -- ``--resume`` continues from ``last.pt``; a folder that
+  holds only ``best.pt`` (written by an older version, or its last.pt removed) is
+  continued from ``best.pt``'s weights, step and sampler with a fresh optimiser (AdamW's
+  moments rebuild within a few hundred steps), and the run says so: a lab user who asks
+  to continue a run expects it to continue, not to be told to start over.
+* **temporaries cleaned** -- a failed save removes its temporary; the ``.*.pt.*.tmp`` of
+  a save that was killed are removed (with a note) when the next run takes the lock.
+* **I/O failures in one line** -- a full disk or a read-only folder ends the run with
+  :class:`squeezelab.outputs.OutputWriteError` naming the file (exit 1), the previous
+  checkpoint under its name untouched.
 
 Under ``torchrun`` (``WORLD_SIZE`` > 1) the process group is initialised
 from the environment (gloo on CPU, NCCL on GPUs), the model is wrapped in
@@ -30,10 +51,9 @@ from __future__ import annotations
 
 import math
 import os
-import shutil
 import signal
 import time
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Any, Iterable, Iterator
@@ -44,7 +64,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from squeezelab import __version__
 from squeezelab.agents.act._torch import nn, torch
-from squeezelab.agents.act.checkpoint import LAST, BEST, CheckpointError, load_checkpoint, save_checkpoint
+from squeezelab.agents.act.checkpoint import (
+    LAST, BEST, CheckpointError, copy_checkpoint, load_checkpoint, remove_temporaries, save_checkpoint,
+)
 from squeezelab.clock import utc_timestamp
 from squeezelab.training.data import (
     ChunkDataset, DatasetError, Prefetcher, ShardedSampler, compute_stats, scan, split, trained_on,
@@ -55,6 +77,7 @@ from squeezelab.agents.act.resnet import load_pretrained_file
 from squeezelab.agents.act.runtime import autocast, resolve_device, resolve_precision
 from squeezelab.config import ACTConfig
 from squeezelab.episodes import IMAGE_CAM, QPOS_NAMES
+from squeezelab.outputs import OutputBusy, OutputLock, OutputRefused, OutputWriteError, lock_output, make_dir
 
 
 class TrainError(ValueError):
@@ -160,12 +183,19 @@ class Dist:
 
 
 # ---------------------------------------------------------------------------
-# Stop on Ctrl-C / SIGTERM at a step boundary
+# Stop on Ctrl-C / SIGTERM / SIGHUP at a step boundary
 # ---------------------------------------------------------------------------
+
+#: the signals that stop a training at the end of its step (SIGHUP: the terminal was closed)
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 class StopFlag:
-    """First SIGINT/SIGTERM sets the flag; a second SIGINT raises KeyboardInterrupt."""
+    """First SIGINT/SIGTERM/SIGHUP sets the flag; a second SIGINT raises KeyboardInterrupt.
+
+    Installed over the command line's own handlers (squeezelab.cli turns SIGTERM and SIGHUP
+    into KeyboardInterrupt, which would leave the run without its last.pt) for the training
+    loop and the final saves."""
 
     def __init__(self) -> None:
         self.requested = False
@@ -184,7 +214,7 @@ class StopFlag:
         if threading.current_thread() is not threading.main_thread():
             yield self
             return
-        old = {s: signal.signal(s, self._handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        old = {s: signal.signal(s, self._handler) for s in STOP_SIGNALS}
         try:
             yield self
         finally:
@@ -311,6 +341,30 @@ def _progress(console: Console, quiet: bool) -> Progress:
     )
 
 
+def _say(console: Console) -> Callable[..., None]:
+    """``console.print`` that a vanished terminal (EIO after a hang-up, EPIPE) cannot stop: the
+    training goes on to its step boundary and saves last.pt whatever happened to its output."""
+
+    def say(*args: Any, **kw: Any) -> None:
+        with suppress(OSError):
+            console.print(*args, **kw)
+
+    return say
+
+
+@contextmanager
+def _shown(progress: Progress) -> Iterator[Progress]:
+    """The progress display for the loop; a terminal that is gone when it starts or stops (a
+    closed window) is not an error of the training's."""
+    with suppress(OSError):
+        progress.start()
+    try:
+        yield progress
+    finally:
+        with suppress(OSError):
+            progress.stop()
+
+
 def train(opts: TrainOptions) -> TrainResult:
     """Run (or resume) one training; see the module docstring."""
     console = opts.console or Console(stderr=True)
@@ -320,33 +374,71 @@ def train(opts: TrainOptions) -> TrainResult:
     # the CPU's arithmetic; flushing them to zero makes a step ~8 % faster on a 2-core AVX2 CPU
     # (96x128) and changes nothing a float32 model can represent above that.
     flushed = device.type == "cpu" and torch.set_flush_denormal(True)
+    lock = None
     try:
+        lock = _lock_out(Path(opts.out), dist)
         return _train(opts, console, device, dist)
     finally:
+        if lock is not None:
+            lock.release()
         if flushed:
             torch.set_flush_denormal(False)
         dist.close()
+
+
+def _lock_out(out: Path, dist: Dist) -> OutputLock | None:
+    """Rank 0 (the only writer) locks ``out`` for the whole run; every rank learns whether it could,
+    so a refused lock stops all of them instead of leaving the others waiting in a collective."""
+    lock = None
+    error: Exception | None = None
+    if dist.main:
+        try:
+            lock = lock_output(out.resolve(), what="training")
+        except (OutputBusy, OutputRefused, OutputWriteError) as e:
+            error = e
+    if dist.any_true(error is not None):
+        if error is not None:
+            raise error
+        raise TrainError(f"{out}: rank 0 could not lock the checkpoint folder (see its message)")
+    return lock
 
 
 def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dist) -> TrainResult:
     if device.type == "cuda" and dist.initialised:
         device = torch.device("cuda", dist.local_rank)
     out = Path(opts.out)
-    say = console.print if dist.main else (lambda *a, **k: None)
+    say = _say(console) if dist.main else (lambda *a, **k: None)
 
-    # -- resume: the run's config and state come from last.pt ----------------------------
+    # -- under the lock: what a killed save left is removed ------------------------------
+    if out.exists() and not out.is_dir():
+        raise OutputRefused(f"--out {out} is a file; give a checkpoint folder")
+    if dist.main:
+        for folder in [out, *sorted(out.glob("budget-*"))]:
+            for note in remove_temporaries(folder):
+                say(f"[yellow]note:[/] {note}", highlight=False)
+    dist.barrier()
+
+    # -- resume: the run's config and state come from last.pt (or best.pt) --------------
     ckpt = None
     cfg = opts.cfg
     if opts.resume:
         last = out / LAST
-        if not last.is_file():
-            raise TrainError(f"--resume: no {LAST} in {out}")
+        source = last if last.is_file() else out / BEST
+        if not source.is_file():
+            raise TrainError(f"--resume: no {LAST} (nor {BEST}) in {out}: nothing to continue")
         try:
-            ckpt = load_checkpoint(last)
+            ckpt = load_checkpoint(source)
         except CheckpointError as e:
-            raise TrainError(f"--resume: {e}") from None
+            hint = (f"; move it aside to continue from {BEST}" if source == last and (out / BEST).is_file()
+                    else "")
+            raise TrainError(f"--resume: {e}{hint}") from None
+        if "sampler" not in ckpt.meta:
+            raise TrainError(f"--resume: {source} holds no sampler state (not written by `squeezelab train`)")
         if ckpt.optimizer is None:
-            raise TrainError(f"--resume: {last} holds no optimiser state")
+            if source == last:
+                raise TrainError(f"--resume: {last} holds no optimiser state")
+            say(f"[yellow]note:[/] {out} has no {LAST}: continuing from {BEST} (step {ckpt.meta['step']}) "
+                "with a fresh optimiser", highlight=False)
         cfg = ACTConfig.model_validate(ckpt.meta["config"])
     elif (out / LAST).exists() or (out / BEST).exists():
         raise TrainError(f"{out} already holds checkpoints: --resume to continue that run, or choose another --out")
@@ -357,7 +449,7 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
     trials, infos = scan(opts.datasets)
     ids = [i.dataset_id for i in infos]
     if ckpt is not None and ckpt.meta.get("dataset_ids") != ids:
-        raise TrainError(f"--resume: {out / LAST} was trained on datasets {ckpt.meta.get('dataset_ids')}, "
+        raise TrainError(f"--resume: {ckpt.path} was trained on datasets {ckpt.meta.get('dataset_ids')}, "
                          f"these are {ids}")
     rates = {t.rate_hz for t in trials}
     if len(rates) > 1:
@@ -405,7 +497,8 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
     history: list[dict[str, float]] = []
     sampler = ShardedSampler(len(train_ds), cfg.batch_size, cfg.seed, dist.rank, dist.world)
     if ckpt is not None:
-        optimizer.load_state_dict(ckpt.optimizer)
+        if ckpt.optimizer is not None:          # None: best.pt alone, a fresh optimiser (see above)
+            optimizer.load_state_dict(ckpt.optimizer)
         step = int(ckpt.meta["step"])
         best_l1 = float(ckpt.meta.get("best_val_l1") if ckpt.meta.get("best_val_l1") is not None else math.inf)
         best_step = int(ckpt.meta.get("best_step", -1))
@@ -458,6 +551,8 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
 
     def save_best(loss: float) -> None:
         nonlocal best_written
+        if dist.main and saved_at != step and not (out / LAST).is_file():
+            save_last(loss)                 # never a best.pt without a last.pt to resume from
         best_written = True
         if dist.main:
             save_checkpoint(out / BEST, model.state_dict(), meta_now("best", loss))
@@ -470,10 +565,7 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
         if val_ds is None or not best_written:
             save_checkpoint(folder / BEST, model.state_dict(), {**meta_now("best", loss), "budget_steps": step})
             return
-        folder.mkdir(parents=True, exist_ok=True)
-        tmp = folder / (BEST + ".tmp")
-        shutil.copyfile(out / BEST, tmp)
-        os.replace(tmp, folder / BEST)
+        copy_checkpoint(out / BEST, folder / BEST)
 
     bad = sorted(k for k in snapshots if k < 1 or k > total_steps)
     if bad:
@@ -487,7 +579,7 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
                          "train those budgets in a fresh --out")
 
     if dist.main:
-        out.mkdir(parents=True, exist_ok=True)
+        make_dir(out)
         n_reg = sum(t.steps for t in trials)
         skipped = sum(sum(i.skipped.values()) for i in infos)
         say(f"ACT: {len(train_trials)} training / {len(val_trials)} validation trials "
@@ -514,60 +606,64 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
     start_step = step
     model.train()
     progress = _progress(console, opts.quiet or not dist.main)
-    try:
-        with stop.installed(), progress:
-            task = progress.add_task("train", total=total_steps, completed=step, loss=float("nan"), val="-", sps=0.0)
-            while step < total_steps:
-                if dist.any_true(stop.requested):
-                    interrupted = True
-                    break
-                losses = optimiser_step(net, model, loader.next(), optimizer, params, cfg, device, precision)
-                step += 1
-                loss_value = float(losses["loss"].detach())
-                if not math.isfinite(loss_value):
-                    save_last(loss_value)
-                    raise TrainError(f"loss is {loss_value} at step {step} (last.pt saved); lower lr or check the data")
-                sps = (step - start_step) / max(time.perf_counter() - t_start, 1e-9)
-                progress.update(task, completed=step, loss=loss_value, sps=sps)
-                if opts.progress is not None and dist.main:
-                    opts.progress(step, total_steps)
-                last_step = step == total_steps
-                snap = step in snapshots            # a multiple of val_every: validated below
-                if dist.main and (step % cfg.val_every == 0 or last_step):
-                    entry = {"step": float(step), "loss": loss_value, "l1": float(losses["l1"].detach()),
-                             "kl": float(losses["kl"].detach())}
-                    if val_ds is not None:
-                        v = validate(model, val_ds, val_idx, cfg.batch_size, device, precision, cfg.kl_weight)
-                        entry.update({f"val_{k}": x for k, x in v.items()})
-                        improved = v["l1_zero"] < best_l1
-                        if improved:
-                            best_l1, best_step = v["l1_zero"], step
-                        history.append(entry)
-                        progress.update(task, val=f"{v['l1_zero']:.4f}" + (" *" if improved else ""))
-                        msg = (f"step {step}/{total_steps}  loss {loss_value:.4f}  val l1 {v['l1_zero']:.4f}"
-                               f"{' (best)' if improved else ''}  {sps:.2f} steps/s")
-                        if opts.quiet:
-                            say(msg, highlight=False)
-                        if improved:
-                            save_best(loss_value)
-                    else:
-                        history.append(entry)
-                if dist.main and (step % cfg.save_every == 0 or last_step):
-                    save_last(loss_value)
-                if dist.main and snap:
-                    save_snapshot(loss_value)
-            seconds = time.perf_counter() - t_start
-    finally:
-        if loader is not None:
-            loader.close()
-    if dist.main:
-        if saved_at != step:
-            save_last(loss_value)
-        if val_ds is None or not best_written:     # no validation (yet): the final weights
-            save_best(loss_value)
-        if interrupted:
-            say(f"[yellow]{stop.signal_name or 'stop'}: stopped at step {step}; saved {out / LAST} "
-                f"(continue with --resume)[/]", highlight=False)
+    # the handlers stay until the final saves are written: a signal then only sets the flag again
+    with stop.installed():
+        try:
+            with _shown(progress):
+                task = progress.add_task("train", total=total_steps, completed=step, loss=float("nan"), val="-",
+                                         sps=0.0)
+                while step < total_steps:
+                    if dist.any_true(stop.requested):
+                        interrupted = True
+                        break
+                    losses = optimiser_step(net, model, loader.next(), optimizer, params, cfg, device, precision)
+                    step += 1
+                    loss_value = float(losses["loss"].detach())
+                    if not math.isfinite(loss_value):
+                        save_last(loss_value)
+                        raise TrainError(f"loss is {loss_value} at step {step} (last.pt saved); "
+                                         "lower lr or check the data")
+                    sps = (step - start_step) / max(time.perf_counter() - t_start, 1e-9)
+                    progress.update(task, completed=step, loss=loss_value, sps=sps)
+                    if opts.progress is not None and dist.main:
+                        opts.progress(step, total_steps)
+                    last_step = step == total_steps
+                    snap = step in snapshots            # a multiple of val_every: validated below
+                    if dist.main and (step % cfg.val_every == 0 or last_step):
+                        entry = {"step": float(step), "loss": loss_value, "l1": float(losses["l1"].detach()),
+                                 "kl": float(losses["kl"].detach())}
+                        if val_ds is not None:
+                            v = validate(model, val_ds, val_idx, cfg.batch_size, device, precision, cfg.kl_weight)
+                            entry.update({f"val_{k}": x for k, x in v.items()})
+                            improved = v["l1_zero"] < best_l1
+                            if improved:
+                                best_l1, best_step = v["l1_zero"], step
+                            history.append(entry)
+                            progress.update(task, val=f"{v['l1_zero']:.4f}" + (" *" if improved else ""))
+                            msg = (f"step {step}/{total_steps}  loss {loss_value:.4f}  val l1 {v['l1_zero']:.4f}"
+                                   f"{' (best)' if improved else ''}  {sps:.2f} steps/s")
+                            if opts.quiet:
+                                say(msg, highlight=False)
+                            if improved:
+                                save_best(loss_value)
+                        else:
+                            history.append(entry)
+                    if dist.main and (step % cfg.save_every == 0 or last_step) and saved_at != step:
+                        save_last(loss_value)
+                    if dist.main and snap:
+                        save_snapshot(loss_value)
+                seconds = time.perf_counter() - t_start
+        finally:
+            if loader is not None:
+                loader.close()
+        if dist.main:
+            if saved_at != step:
+                save_last(loss_value)
+            if val_ds is None or not best_written:     # no validation (yet): the final weights
+                save_best(loss_value)
+            if interrupted:
+                say(f"[yellow]{stop.signal_name or 'stop'}: stopped at step {step}; saved {out / LAST} "
+                    f"(continue with --resume)[/]", highlight=False)
     dist.barrier()
     sps = (step - start_step) / max(seconds, 1e-9)
     return TrainResult(step=step, interrupted=interrupted, best_val_l1=best_l1, best_step=best_step,
