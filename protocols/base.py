@@ -104,6 +104,10 @@ class TrialProtocol:
     FINISHING: ClassVar[frozenset] = frozenset()
     #: stop reasons that make a trial complete
     COMPLETE_REASONS: ClassVar[tuple[str, ...]] = ()
+    #: Log each thing lost at ERROR.  False when the caller prints the run's outcome itself
+    #: (``collect``: :func:`squeezelab.display.report_outcome` says each ``lost:`` line), so
+    #: that a full disk is one line, not the same line twice (it is then logged at INFO).
+    log_lost: bool = True
 
     def __init__(self, cfg: Config, rig: Rig, agent: Agent, dataset: Dataset, *, control: RunControl,
                  seed: int, target_trials: int | None, target_bottles: int | None,
@@ -252,7 +256,7 @@ class TrialProtocol:
         return {}
 
     def _lose(self, line: str) -> None:
-        log.error("%s", line)
+        log.log(logging.ERROR if self.log_lost else logging.INFO, "%s", line)
         self.status.lost.append(line)
         self.status.message = line
         if not self.control.stop_requested:

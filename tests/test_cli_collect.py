@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -88,3 +89,31 @@ def test_ctrl_c_in_real_time_keeps_the_trial_and_exits_0(tmp_path):
         dt = np.diff(f["timing/actual"][...])
         assert np.median(dt) == pytest.approx(1 / 15, abs=0.005)
     assert "interrupted" in stdout
+
+
+def test_recovery_is_reported_once(tmp_path):
+    """A run killed mid-trial leaves a ``.partial``; the next start recovers it and says so
+    once (Dataset.open logs it at INFO only; the session prints it), not on stdout and stderr both."""
+    out = tmp_path / "rec"
+    fast = ["--set", "rig.camera.driver=none", "--set", "sim.devices.arm.grasp_s=0.2",
+            "--set", "sim.devices.arm.lift_s=0.2", "--set", "sim.devices.arm.turn_s=0.3",
+            "--set", "protocol.settle_s=0.3", "--set", "protocol.p_init_window_pa=[-2500.0, -2000.0]",
+            "--set", "episodes.flush_every=5"]
+    cli = [str(Path(sys.executable).with_name("squeezelab")), "collect"]
+    proc = subprocess.Popen([*cli, "--trials", "3", "--out", str(out), "--realtime", "--quiet", *fast],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline and not any(p.stat().st_size > 20_000 for p in out.glob(".episode_*.partial")):
+            time.sleep(0.05)
+        time.sleep(0.5)
+    finally:
+        proc.kill()
+        proc.wait(10)
+    r = subprocess.run([*cli, "--trials", "1", "--quiet", "--out", str(out), *fast],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    both = " ".join((r.stdout + r.stderr).split())
+    assert both.count("recovered as episode_0000.hdf5") == 1, both
+    assert "recovered" not in r.stderr
+    assert [p.name for p in list_episodes(out)] == ["episode_0000.hdf5", "episode_0001.hdf5"]

@@ -11,8 +11,11 @@ from typing import Optional
 import numpy as np
 import typer
 
-from squeezelab.cli import app, console
+from rich.markup import escape
+
+from squeezelab.cli import app, console, err_console
 from squeezelab.config import ConfigError, load_config
+from squeezelab.display import open_console
 
 
 def config_with_flags(config: Optional[Path], seed: Optional[int], realtime: bool, set_: list[str],
@@ -50,7 +53,7 @@ def collect(
     model squeezes it, or you with --operator keyboard).  --agent manual: people squeeze the
     bottle by hand, 10 s trials until each person's bottle is empty; only the pressure is recorded."""
     from squeezelab.agents.registry import AGENTS, make_agent
-    from squeezelab.display import report_outcome, summary_table
+    from squeezelab.display import summary_table
     from squeezelab.session import run_collection
 
     if agent not in AGENTS:
@@ -94,18 +97,32 @@ def collect(
         outcome = asyncio.run(run_collection(
             cfg, a, out, trials=trials, bottles=bottles, console=console, live=live,
             agent_attrs=attrs, needs_trigger=agent == "teleop",
-            observer=observer,
+            observer=observer, reported=True,
         ))
     finally:
         if observer is not None:
             observer.close()
     results = outcome.status.results
-    console.print(summary_table(results, title=f"{agent}: {len(results)} trial(s) in {out}"))
+    con = open_console(console, err_console)      # the summary to whatever is still open
+    con.print(summary_table(results, title=f"{agent}: {len(results)} trial(s) in {out}"))
     sig = np.array([r.sigma_pa for r in results if r.complete and math.isfinite(r.sigma_pa)])
     if len(sig):
-        console.print(f"σ over complete trials: {sig.mean():.1f} ± {sig.std(ddof=1) if len(sig) > 1 else 0:.1f} Pa "
-                      f"(n = {len(sig)}); simulated {outcome.sim_seconds:.0f} s; overruns {outcome.overruns}")
-    raise typer.Exit(report_outcome(console, outcome))
+        con.print(f"σ over complete trials: {sig.mean():.1f} ± {sig.std(ddof=1) if len(sig) > 1 else 0:.1f} Pa "
+                  f"(n = {len(sig)}); simulated {outcome.sim_seconds:.0f} s; overruns {outcome.overruns}")
+    raise typer.Exit(_report(outcome, out))
+
+
+def _report(outcome, out: Path) -> int:
+    """How the run ended (:func:`~squeezelab.display.report_outcome`), and -- when stdout closed
+    but the run stopped for another reason (a SIGHUP first, or its end) -- one line on
+    stderr saying so and where the trials are."""
+    from squeezelab.display import OUTPUT_CLOSED, STDOUT, report_outcome
+
+    code = report_outcome(open_console(console, err_console), outcome)
+    if STDOUT.closed and outcome.stop_reason != OUTPUT_CLOSED:
+        err_console.print(f"[yellow]stdout closed ({STDOUT.closed_by}); the trials are in {escape(str(out))}[/]",
+                          highlight=False, soft_wrap=True)
+    return code
 
 
 #: ``--operator``: a shortcut for the simulated trigger's driver (who squeezes it).
@@ -139,7 +156,7 @@ def _teleop_trigger(cfg):
 def _collect_manual(cfg, out: Path, *, people: Optional[int], trials: Optional[int], quiet: bool) -> int:
     """``--agent manual``: each person squeezes a full bottle by hand in 10 s trials until it is empty."""
     from squeezelab import registry
-    from squeezelab.display import report_outcome, summary_table
+    from squeezelab.display import summary_table
     from squeezelab.session import run_manual
 
     n_people = people if people is not None else cfg.agents.manual.people
@@ -149,16 +166,17 @@ def _collect_manual(cfg, out: Path, *, people: Optional[int], trials: Optional[i
         raise typer.BadParameter(f"the {hand.name!r} hand prompts a person on this terminal (stdin is not a TTY)",
                                  param_hint="--agent")
     outcome = asyncio.run(run_manual(cfg, out, people=n_people, trials=trials, console=console,
-                                     live=not quiet and not hand.terminal))
+                                     live=not quiet and not hand.terminal, reported=True))
     results = outcome.status.results
-    console.print(summary_table(results, title=f"manual: {len(results)} trial(s) from {n_people} people in {out}"))
-    console.print(manual_table(results))
+    con = open_console(console, err_console)
+    con.print(summary_table(results, title=f"manual: {len(results)} trial(s) from {n_people} people in {out}"))
+    con.print(manual_table(results))
     sig = np.array([r.sigma_pa for r in results if r.complete and math.isfinite(r.sigma_pa)])
     if len(sig):
-        console.print(f"σ over complete trials: {sig.mean():.0f} ± {sig.std(ddof=1) if len(sig) > 1 else 0:.0f} Pa "
-                      f"(n = {len(sig)}, best {sig.min():.0f}, worst {sig.max():.0f}, "
-                      f"{int((sig > 1000).sum())} above 1000 Pa); simulated {outcome.sim_seconds:.0f} s")
-    raise typer.Exit(report_outcome(console, outcome))
+        con.print(f"σ over complete trials: {sig.mean():.0f} ± {sig.std(ddof=1) if len(sig) > 1 else 0:.0f} Pa "
+                  f"(n = {len(sig)}, best {sig.min():.0f}, worst {sig.max():.0f}, "
+                  f"{int((sig > 1000).sum())} above 1000 Pa); simulated {outcome.sim_seconds:.0f} s")
+    raise typer.Exit(_report(outcome, out))
 
 
 def manual_table(results):
