@@ -623,7 +623,7 @@ class Study:
         act_cfg.seed = self.seed
         if drop is not None:
             act_cfg.drop_inputs = (drop,)
-        resume = (out / "last.pt").exists()
+        resume = (out / "last.pt").exists() or (out / "best.pt").exists()   # train resumes from either
         snapshots = tuple(self.budget_list()) if self.plan.budgets and drop is None else ()
         opts = TrainOptions(datasets=[self.folder(data)], out=out, cfg=act_cfg, resume=resume, steps=steps,
                             quiet=True, console=self.console, progress=lambda step, total: tick(step / total),

@@ -100,8 +100,7 @@ def collect(
             observer=observer, reported=True,
         ))
     finally:
-        if observer is not None:
-            observer.close()
+        view_error = close_view(observer)
     results = outcome.status.results
     con = open_console(console, err_console)      # the summary to whatever is still open
     con.print(summary_table(results, title=f"{agent}: {len(results)} trial(s) in {out}"))
@@ -109,7 +108,29 @@ def collect(
     if len(sig):
         con.print(f"σ over complete trials: {sig.mean():.1f} ± {sig.std(ddof=1) if len(sig) > 1 else 0:.1f} Pa "
                   f"(n = {len(sig)}); simulated {outcome.sim_seconds:.0f} s; overruns {outcome.overruns}")
-    raise typer.Exit(_report(outcome, out))
+    raise typer.Exit(max(_report(outcome, out), _view_failed(view_error)))
+
+
+def close_view(observer) -> Exception | None:
+    """Close the ``--view`` observer; a view file that could not be written is returned, to be
+    reported after the run's summary (the trials are kept either way)."""
+    from squeezelab.outputs import OutputWriteError
+
+    if observer is None:
+        return None
+    try:
+        observer.close()
+    except OutputWriteError as e:
+        return e
+    return None
+
+
+def _view_failed(error: Exception | None) -> int:
+    if error is None:
+        return 0
+    err_console.print(f"[red]write error:[/] {escape(str(error))} (the trials are kept)", highlight=False,
+                      soft_wrap=True)
+    return 1
 
 
 def _report(outcome, out: Path) -> int:

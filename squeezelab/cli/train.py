@@ -75,7 +75,9 @@ def train(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar; a line per validation"),
 ) -> int:
     """Train an ACT policy (ResNet18 + CVAE transformer) on complete trials; Ctrl-C, SIGTERM or SIGHUP saves last.pt."""
-    from squeezelab.config import ACTConfig, ConfigError, load_config
+    from pydantic import ValidationError
+
+    from squeezelab.config import ACTConfig, ConfigError, format_validation_error, load_config
 
     size = _parse_size(image_size)
     if resume:
@@ -93,9 +95,8 @@ def train(
             updates[key] = value
     try:
         act_cfg = ACTConfig.model_validate({**cfg.agents.act.model_dump(), **updates})
-    except Exception as e:  # pydantic ValidationError -> one line
-        first = e.errors()[0] if hasattr(e, "errors") else {"loc": (), "msg": str(e)}
-        raise ConfigError(f"command line: {'.'.join(map(str, first['loc'])) or 'agents.act'}: {first['msg']}") from None
+    except ValidationError as e:            # one line naming the key, the value and its range
+        raise ConfigError(format_validation_error(e, "command line", ACTConfig, prefix="agents.act")) from None
     mod = _import_act()
     from squeezelab.agents.act.checkpoint import CheckpointError
     from squeezelab.training.data import DatasetError
@@ -168,26 +169,26 @@ def eval_cmd(
                   f"from {agent.path}; {agent.describe()}, "
                   + ("first action of each chunk" if coeff is None else f"temporal ensembling {coeff:g}"),
                   highlight=False)
+    from squeezelab.cli.collect import _view_failed, close_view
     from squeezelab.cli.export import open_view_option
+    from squeezelab.display import open_console, report_outcome
 
     observer = open_view_option(view)
     try:
         outcome = asyncio.run(run_collection(cfg, agent, out, trials=trials, bottles=bottles, console=console,
-                                             live=not quiet, agent_attrs=attrs, observer=observer))
+                                             live=not quiet, agent_attrs=attrs, observer=observer, reported=True))
     finally:
-        if observer is not None:
-            observer.close()
+        view_error = close_view(observer)
+    con = open_console(console, err_console)      # the summary to whatever is still open
     results = outcome.status.results
-    console.print(summary_table(results, title=f"act ({agent.trained_on}): {len(results)} trial(s) in {out}"))
+    con.print(summary_table(results, title=f"act ({agent.trained_on}): {len(results)} trial(s) in {out}"))
     sig = np.array([r.sigma_pa for r in results if r.complete and math.isfinite(r.sigma_pa)])
     if len(sig):
-        console.print(f"σ over complete trials: {sig.mean():.1f} ± {sig.std(ddof=1) if len(sig) > 1 else 0:.1f} Pa "
+        con.print(f"σ over complete trials: {sig.mean():.1f} ± {sig.std(ddof=1) if len(sig) > 1 else 0:.1f} Pa "
                       f"(n = {len(sig)}); simulated {outcome.sim_seconds:.0f} s; overruns {outcome.overruns}")
     lat = agent.latency_summary()
     if lat:
-        console.print(f"policy step: p50 {lat['p50_ms']:.1f} ms, p99 {lat['p99_ms']:.1f} ms, max {lat['max_ms']:.1f} ms "
+        con.print(f"policy step: p50 {lat['p50_ms']:.1f} ms, p99 {lat['p99_ms']:.1f} ms, max {lat['max_ms']:.1f} ms "
                       f"over {int(lat['n'])} steps (control period {1000 / cfg.protocol.rate_hz:.1f} ms)",
                       highlight=False)
-    from squeezelab.display import report_outcome
-
-    raise typer.Exit(report_outcome(console, outcome))
+    raise typer.Exit(max(report_outcome(con, outcome), _view_failed(view_error)))

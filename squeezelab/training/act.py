@@ -75,7 +75,9 @@ from squeezelab.training.data import (
 from squeezelab.agents.act.model import ACT, ModelSpec, act_loss, count_parameters
 from squeezelab.agents.act.resnet import load_pretrained_file
 from squeezelab.agents.act.runtime import autocast, resolve_device, resolve_precision
-from squeezelab.config import ACTConfig
+from pydantic import ValidationError
+
+from squeezelab.config import ACTConfig, format_validation_error
 from squeezelab.episodes import IMAGE_CAM, QPOS_NAMES
 from squeezelab.outputs import OutputBusy, OutputLock, OutputRefused, OutputWriteError, lock_output, make_dir
 
@@ -439,7 +441,11 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
                 raise TrainError(f"--resume: {last} holds no optimiser state")
             say(f"[yellow]note:[/] {out} has no {LAST}: continuing from {BEST} (step {ckpt.meta['step']}) "
                 "with a fresh optimiser", highlight=False)
-        cfg = ACTConfig.model_validate(ckpt.meta["config"])
+        try:
+            cfg = ACTConfig.model_validate(ckpt.meta["config"])
+        except ValidationError as e:
+            raise TrainError(f"--resume: {source}: its saved config is no longer valid "
+                             f"({format_validation_error(e, 'checkpoint', ACTConfig, prefix='agents.act')})") from None
     elif (out / LAST).exists() or (out / BEST).exists():
         raise TrainError(f"{out} already holds checkpoints: --resume to continue that run, or choose another --out")
     total_steps = opts.steps if opts.steps is not None else cfg.steps
@@ -620,9 +626,14 @@ def _train(opts: TrainOptions, console: Console, device: torch.device, dist: Dis
                     step += 1
                     loss_value = float(losses["loss"].detach())
                     if not math.isfinite(loss_value):
-                        save_last(loss_value)
-                        raise TrainError(f"loss is {loss_value} at step {step} (last.pt saved); "
-                                         "lower lr or check the data")
+                        # The weights are now non-finite too: they are not saved over last.pt (a
+                        # resume would only train into the same NaN); the checkpoints on disk are
+                        # those of the last finite step that saved.
+                        kept = (f"{LAST} is from step {saved_at}" if saved_at >= 0 else
+                                f"{LAST} is the one resumed from" if ckpt is not None and (out / LAST).is_file()
+                                else f"no {LAST} was written")
+                        raise TrainError(f"loss is {loss_value} at step {step}; not saved ({kept}); "
+                                         "lower lr or check the data, and train into a new --out")
                     sps = (step - start_step) / max(time.perf_counter() - t_start, 1e-9)
                     progress.update(task, completed=step, loss=loss_value, sps=sps)
                     if opts.progress is not None and dist.main:
