@@ -240,7 +240,7 @@ class ManualProtocol(TrialProtocol):
                 reason, detail = "fault", problem
                 break
             if self.writer is not None and self.writer.failed:
-                reason, detail = "fault", "the trial file could not be written"
+                reason, detail = "fault", self.writer.failure or "the trial file could not be written"
                 break
         self._collect(end)
         self.stop_reason, self.stop_detail = reason, detail

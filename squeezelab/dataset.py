@@ -3,17 +3,41 @@
 Every command that writes trials (``collect``, ``eval``, ``reproduce``) opens
 its output folder through :meth:`Dataset.open`, which
 
-1. takes an exclusive lock (``flock`` on ``DIR/.lock``) held for the whole run --
-   a second writer gets :class:`DatasetBusy` naming the folder and the holder's
-   pid (exit code 2).  The kernel drops the lock when the process dies, even
-   under SIGKILL, so a crash never leaves the folder locked;
-2. recovers what a crashed writer left behind: each ``.episode_NNNN.hdf5.partial``
-   that still reads as a trial is finished as ``complete = False``,
-   ``stop_reason = "interrupted"``, ``recovered = True`` and put under its final
-   name; one that does not read (killed before its first flush) is moved to
-   ``DIR/lost+found/``.  Either way it is reported, and the numbering continues
-   without a gap;
-3. numbers new trials after the last finished one.
+1. takes two exclusive locks held for the whole run: the output lock beside the
+   folder (``PARENT/.NAME.lock``, :func:`squeezelab.outputs.lock_output`, the one
+   ``export`` and ``merge`` take before they publish a folder there) and the
+   folder's own ``DIR/.lock`` (the one ``--overwrite`` takes before it replaces a
+   dataset).  A second writer gets :class:`DatasetBusy` (an
+   :class:`~squeezelab.outputs.OutputBusy`) naming the folder and the holder's pid
+   (exit code 2).  Where the parent folder is not writable but the dataset folder
+   is, the inner lock alone is taken.  The kernel drops the locks when the process
+   dies, even under SIGKILL, so a crash never leaves the folder locked.  A
+   ``--out`` that is a file is refused (:class:`~squeezelab.outputs.OutputRefused`);
+2. rebuilds a damaged ``manifest.json`` from the trial files (the old one kept as
+   ``manifest.json.damaged-<n>``) and says so;
+3. recovers what a crashed writer left behind, idempotently (a process killed
+   during the recovery itself leaves a state the next start completes to the same
+   result):
+
+   * a ``.partial`` the writer finalised (``finalised = True``: killed just before
+     the link) is published as the writer finished it (``complete`` as it set it),
+     and so is a finalised ``.episode_NNNN.hdf5.finishing`` (a recovery killed just
+     before its link);
+   * a ``.partial`` or ``.finishing`` that is already the final file (killed between
+     the link and the unlink) is just removed;
+   * otherwise a ``.partial`` that still reads as a trial is finished again from
+     scratch, into a new ``.finishing`` file (the ``.partial`` is only read: a
+     writer killed in its time shift left each column where the shift's record
+     says, and none is shifted twice), as ``complete = False``, ``stop_reason =
+     "interrupted"``, ``recovered = True``, cut to the steps every per-step dataset
+     holds (what was cut recorded in ``recovery_cut``), and put under its final
+     name; one that does not read (killed before its first flush) is moved to
+     ``DIR/lost+found/``.
+
+   Either way it is reported (in :attr:`Dataset.recovered`, for the caller to print:
+   it is logged only at INFO level, so that it is not said twice), and the
+   numbering continues without a gap;
+4. numbers new trials after the last finished one.
 
 The manifest (``manifest.json``) is a summary for people and tools; the trial
 files are the truth.  :meth:`Dataset.add_trial` updates it atomically; when that
@@ -44,18 +68,22 @@ import numpy as np
 
 from squeezelab.clock import utc_timestamp
 from squeezelab.episodes import (
-    PHASE, TIME, TIMING_SCHEDULED, _TIME_COLUMNS, episode_name, list_episodes, manifest_entry, next_episode_index,
-    read_manifest, write_manifest,
+    MANIFEST, RECOVERY_STREAM_MARGIN_S, TIME, EpisodeError, TrialDataMissing, episode_name, finish_and_publish, finishing_path, is_finalised,
+    list_episodes, manifest_entry, next_episode_index, publish_finished, read_manifest, rebuild_manifest,
+    write_manifest,
 )
+from squeezelab.outputs import OutputBusy, OutputLock, OutputRefused, OutputWriteError, lock_output
 
 log = logging.getLogger(__name__)
 
 LOCK = ".lock"
 LOST_AND_FOUND = "lost+found"
 _PARTIAL_RE = re.compile(r"^\.episode_(\d+)\.hdf5\.partial$")
+_LEFTOVER_RE = re.compile(r"^\.episode_(\d+)\.hdf5\.(partial|finishing)$")
+RECOVERED_FAULT = "recovered: the writing process died during this trial"
 
 
-class DatasetBusy(RuntimeError):
+class DatasetBusy(OutputBusy):
     """Another run holds the folder's lock; the message names the folder and the holder."""
 
 
@@ -76,7 +104,10 @@ class Recovery:
     """What :meth:`Dataset.open` did with one leftover ``.partial`` file."""
 
     partial: str
-    outcome: str            # "recovered" (now a trial file) | "moved" (to lost+found) | "listed" (in the manifest)
+    # "recovered" (now a trial file) | "published" (finished by the writer, now under its
+    # final name) | "cleaned" (a leftover name of a published file, removed) | "moved" (to
+    # lost+found) | "listed" (in the manifest) | "manifest" (manifest.json rebuilt)
+    outcome: str
     target: str
     detail: str = ""
 
@@ -84,7 +115,14 @@ class Recovery:
         if self.outcome == "listed":
             return f"{self.partial}: missing from the manifest (its update failed); listed now"
         if self.outcome == "recovered":
-            return f"{self.partial}: left by a run that died; recovered as {self.target} (complete = False)"
+            cut = f"; {self.detail}" if self.detail else ""
+            return f"{self.partial}: left by a run that died; recovered as {self.target} (complete = False){cut}"
+        if self.outcome == "published":
+            return f"{self.partial}: finished by a run that died before publishing it; published as {self.target}"
+        if self.outcome == "cleaned":
+            return f"{self.partial}: a leftover name of {self.target} (the run died while publishing it); removed"
+        if self.outcome == "manifest":
+            return f"{MANIFEST}: damaged ({self.detail}); rebuilt from the trial files, the old one kept as {self.target}"
         return f"{self.partial}: left by a run that died, unreadable ({self.detail}); moved to {self.target}"
 
 
@@ -94,28 +132,57 @@ class Dataset:
     next_index: int = 0
     recovered: list[Recovery] = field(default_factory=list)
     _fd: int | None = None
+    _outer: OutputLock | None = None
 
     # ------------------------------------------------------------------ opening
     @classmethod
-    def open(cls, folder: str | Path, command: str = "") -> "Dataset":
-        """Lock ``folder`` (created if needed) for this process, recover leftovers, number on."""
+    def open(cls, folder: str | Path, command: str = "", *, output_lock: OutputLock | None = None) -> "Dataset":
+        """Lock ``folder`` (created if needed) for this process, recover leftovers, number on.
+
+        ``output_lock``: the caller already holds ``lock_output(folder)`` (a command that
+        locks its output before it knows it will write trials into it); it is used, not
+        taken again -- two ``flock`` calls on two descriptors of one lock file exclude each
+        other even within one process -- and :meth:`close` leaves it to the caller."""
         folder = Path(folder)
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise DatasetWriteError(f"cannot create the dataset folder {folder}: {e.strerror or e}") from None
+        if os.path.lexists(folder) and not folder.is_dir():
+            raise OutputRefused(f"{folder} is a file, not a dataset folder; give a folder as --out")
         ds = cls(folder)
-        ds._lock(command)
         try:
-            ds.recovered = ds._recover_partials()
+            if output_lock is None or not output_lock.held:
+                ds._lock_outer(command)
+            try:
+                folder.mkdir(parents=True, exist_ok=True)
+            except FileExistsError:
+                raise OutputRefused(f"{folder}: it, or a folder above it, is a file; give a folder as --out") \
+                    from None
+            except OSError as e:
+                raise DatasetWriteError(f"cannot create the dataset folder {folder}: {e.strerror or e}") from None
+            ds._lock(command)
+            # a manifest update killed before its rename: the manifest itself is whole
+            (folder / f".{MANIFEST}.tmp").unlink(missing_ok=True)
+            ds.recovered = ds._check_manifest()
+            ds.recovered += ds._recover_partials()
             ds.recovered += ds._list_unlisted()
             ds.next_index = ds._first_free_index()
         except BaseException:
             ds.close()
             raise
         for r in ds.recovered:
-            log.warning("%s", r.line())
+            # The caller reports them (squeezelab.session prints them): logged at INFO only,
+            # so that a command line does not show every line twice.
+            log.info("%s", r.line())
         return ds
+
+    def _lock_outer(self, command: str) -> None:
+        """The output lock beside the folder, which export/merge take before they publish there."""
+        try:
+            self._outer = lock_output(Path(os.path.abspath(self.folder)), command or None)
+        except OutputBusy as e:
+            raise DatasetBusy(str(e)) from None
+        except OutputWriteError:
+            if not (self.folder.is_dir() and os.access(self.folder, os.W_OK)):
+                raise
+            self._outer = None      # a read-only parent: the folder's own lock alone
 
     def _lock(self, command: str) -> None:
         path = self.folder / LOCK
@@ -144,13 +211,18 @@ class Dataset:
         self._fd = fd
 
     def close(self) -> None:
-        """Release the lock (the lock file stays: removing it would race a waiting writer)."""
-        if self._fd is not None:
-            try:
-                fcntl.flock(self._fd, fcntl.LOCK_UN)
-            finally:
-                os.close(self._fd)
-                self._fd = None
+        """Release the locks (the lock files stay: removing one would race a waiting writer)."""
+        try:
+            if self._fd is not None:
+                try:
+                    fcntl.flock(self._fd, fcntl.LOCK_UN)
+                finally:
+                    os.close(self._fd)
+                    self._fd = None
+        finally:
+            if self._outer is not None:
+                self._outer.release()
+                self._outer = None
 
     def __enter__(self) -> "Dataset":
         return self
@@ -211,6 +283,29 @@ class Dataset:
                                     f"({e.strerror or e})") from None
 
     # ------------------------------------------------------------------ recovery
+    def _check_manifest(self) -> list[Recovery]:
+        """Rebuild a damaged manifest from the trial files (under the lock), keeping the old one."""
+        path = self.folder / MANIFEST
+        try:
+            read_manifest(self.folder)
+            return []
+        except EpisodeError as e:
+            reason = str(e).partition("unreadable manifest (")[2].rpartition(")")[0] or str(e)
+        data, bad = rebuild_manifest(self.folder)
+        for line in bad:
+            log.error("%s: not listed in the rebuilt manifest: %s", self.folder, line)
+        n = 1
+        while os.path.lexists(self.folder / f"{MANIFEST}.damaged-{n}"):
+            n += 1
+        kept = self.folder / f"{MANIFEST}.damaged-{n}"
+        try:
+            os.link(path, kept)          # the damaged one stays until the new one replaces it
+            self._write_manifest(data)
+        except OSError as e:
+            raise DatasetWriteError(f"{path} is damaged ({reason}) and could not be rebuilt "
+                                    f"({e.strerror or e})") from None
+        return [Recovery(MANIFEST, "manifest", kept.name, f"{reason}; {len(data['trials'])} trial(s) listed")]
+
     def _list_unlisted(self) -> list[Recovery]:
         """List trial files the manifest misses (its update failed, e.g. on a full disk)."""
         listed = {t.get("file") for t in self.read_manifest().get("trials", [])}
@@ -219,11 +314,11 @@ class Dataset:
             if p.name in listed:
                 continue
             try:
-                with h5py.File(p, "r") as f:
-                    attrs = {k: (v.decode() if isinstance(v, bytes) else (v.item() if isinstance(v, np.generic) else v))
-                             for k, v in f.attrs.items() if k != "config"}
+                with h5py.File(p, "r", locking=False) as f:
+                    attrs = _attrs_of(f)
                     steps = int(f[TIME].shape[0]) if TIME in f else 0
-                self.add_trial(p, attrs, steps, None, relisted=True)
+                extra = {"recovered": True} if attrs.get("recovered") else {}
+                self.add_trial(p, attrs, steps, None, relisted=True, **extra)
             except (OSError, KeyError, ValueError, RuntimeError, DatasetWriteError) as e:
                 log.error("%s is not in the manifest and could not be listed: %s", p.name, e)
                 continue
@@ -231,32 +326,79 @@ class Dataset:
         return out
 
     def _recover_partials(self) -> list[Recovery]:
+        """Finish or clean what a killed writer (or a killed recovery) left, index by index."""
+        indices = sorted({int(m.group(1)) for p in self.folder.iterdir() if (m := _LEFTOVER_RE.match(p.name))})
         out: list[Recovery] = []
-        partials = sorted((p for p in self.folder.iterdir() if _PARTIAL_RE.match(p.name)),
-                          key=lambda p: int(_PARTIAL_RE.match(p.name).group(1)))
-        for p in partials:
-            index = int(_PARTIAL_RE.match(p.name).group(1))
-            final = self.folder / episode_name(index)
-            problem = None if not final.exists() else f"{final.name} already exists"
-            info: dict[str, Any] = {}
-            if problem is None:
-                problem, info = _finish_partial(p)
-            if problem is None:
-                try:
-                    os.link(p, final)          # never replaces an existing file
-                    p.unlink()
-                except OSError as e:
-                    problem = f"could not rename it ({e.strerror or e})"
-            if problem is None:
-                out.append(Recovery(p.name, "recovered", final.name))
-                try:
-                    self.add_trial(final, info["attrs"], info["steps"], None, recovered=True)
-                except DatasetWriteError as e:
-                    log.error("%s", e)
-                continue
-            target = _move_aside(p, self.folder / LOST_AND_FOUND)
-            out.append(Recovery(p.name, "moved", f"{LOST_AND_FOUND}/{target.name}", problem))
+        for index in indices:
+            r = self._recover_one(index)
+            if r is not None:
+                out.append(r)
         return out
+
+    def _recover_one(self, index: int) -> Recovery | None:
+        final = self.folder / episode_name(index)
+        partial = self.folder / f".{final.name}.partial"
+        finishing = finishing_path(final)
+        if final.exists():
+            # Killed between the link and the unlinks: the .finishing is the final file, and
+            # the .partial is what it was made from (an older writer linked the .partial itself).
+            if _same_file(finishing, final) or _same_file(partial, final):
+                name = (partial if partial.exists() else finishing).name
+                partial.unlink(missing_ok=True)
+                finishing.unlink(missing_ok=True)
+                return Recovery(name, "cleaned", final.name)
+            finishing.unlink(missing_ok=True)    # derived from the .partial; the conflict is the .partial's
+            if not partial.exists():
+                return None
+            target = _move_aside(partial, self.folder / LOST_AND_FOUND)
+            return Recovery(partial.name, "moved", f"{LOST_AND_FOUND}/{target.name}", f"{final.name} already exists")
+        # Finished by the writer (or by a recovery) and killed before the link: publish it.
+        for done in (finishing, partial):
+            if done.exists() and is_finalised(done):
+                try:
+                    if done is finishing:
+                        publish_finished(finishing, partial, final)
+                    else:
+                        os.link(partial, final)
+                        partial.unlink()
+                except OSError as e:
+                    log.error("%s: could not be published (%s)", done.name, e.strerror or e)
+                    return None
+                attrs = self._list(final, "published")
+                if attrs.get("recovered"):      # a recovery's own file, killed before its link
+                    return Recovery(partial.name, "recovered", final.name)
+                return Recovery(done.name, "published", final.name)
+        finishing.unlink(missing_ok=True)   # not finalised: written again from the .partial
+        if not partial.exists():
+            return None
+        problem, info = _finish_partial(partial, final)
+        if problem is None:
+            self._list(final, "recovered", info)
+            cut = info.get("cut") or {}
+            detail = ""
+            if cut:
+                detail = "cut to the steps every dataset holds: " + ", ".join(
+                    f"/{name} {a} -> {b}" for name, (a, b) in cut.items())
+            return Recovery(partial.name, "recovered", final.name, detail)
+        finishing.unlink(missing_ok=True)
+        target = _move_aside(partial, self.folder / LOST_AND_FOUND)
+        return Recovery(partial.name, "moved", f"{LOST_AND_FOUND}/{target.name}", problem)
+
+    def _list(self, final: Path, how: str, info: dict[str, Any] | None = None) -> dict[str, Any]:
+        """List a trial recovery put under its final name; returns its attributes ({} unread)."""
+        try:
+            if info is None:
+                with h5py.File(final, "r", locking=False) as f:
+                    info = {"attrs": _attrs_of(f), "steps": int(f[TIME].shape[0])}
+            extra = {"recovered": True} if info["attrs"].get("recovered") else {"published_by_recovery": True}
+            self.add_trial(final, info["attrs"], info["steps"], None, **extra)
+            return info["attrs"]
+        except (OSError, KeyError, ValueError, RuntimeError) as e:
+            log.error("%s: could not be listed (%s); the next start lists it", final.name, e)
+        except DatasetWriteError as e:
+            log.error("%s", e)
+            return info["attrs"] if info else {}
+        return {}
 
 
 def _read_holder(fd: int) -> str:
@@ -267,38 +409,29 @@ def _read_holder(fd: int) -> str:
     return text or "holder unknown"
 
 
-def _finish_partial(p: Path) -> tuple[str | None, dict[str, Any]]:
-    """Close a crashed writer's file as an interrupted trial.  Returns (problem, info)."""
+def _attrs_of(f: h5py.File) -> dict[str, Any]:
+    return {k: (v.decode() if isinstance(v, bytes) else (v.item() if isinstance(v, np.generic) else v))
+            for k, v in f.attrs.items() if k != "config"}
+
+
+def _same_file(a: Path, b: Path) -> bool:
     try:
-        with h5py.File(p, "r+") as f:
-            if TIME not in f or "agent" not in f.attrs:
-                return "no trial data in it", {}
-            t = f[TIME][...]
-            if len(t) == 0:
-                return "no step was written before the run died", {}
-            # The writer keeps raw clock times until it finishes; regulation started at
-            # the first regulate step's deadline (no regulate step: the last step).
-            t_origin = float(t[-1])
-            if PHASE in f and TIMING_SCHEDULED in f:
-                ph = f[PHASE][...]
-                sch = f[TIMING_SCHEDULED][...]
-                reg = np.flatnonzero(ph == 1)
-                if len(reg) and len(sch) > reg[0]:
-                    t_origin = float(sch[reg[0]])
-            for name in _TIME_COLUMNS:
-                if name in f and f[name].shape[0]:
-                    f[name][...] = f[name][...] - t_origin
-            f.attrs["t_origin"] = t_origin
-            f.attrs["complete"] = False
-            f.attrs["stop_reason"] = "interrupted"
-            f.attrs["recovered"] = True
-            f.attrs["fault"] = "recovered: the writing process died during this trial"
-            tt = f[TIME][...]
-            f.attrs["duration_s"] = float(tt[-1]) if tt[-1] > 0 else 0.0
-            attrs = {k: (v.decode() if isinstance(v, bytes) else (v.item() if isinstance(v, np.generic) else v))
-                     for k, v in f.attrs.items() if k != "config"}
-            return None, {"attrs": attrs, "steps": int(len(tt))}
-    except (OSError, KeyError, ValueError, RuntimeError) as e:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def _finish_partial(p: Path, final: Path) -> tuple[str | None, dict[str, Any]]:
+    """Finish a crashed writer's file as an interrupted trial and publish it as ``final``
+    (``p`` itself is only read, but on a full disk).  Returns (problem, info)."""
+    try:
+        info = finish_and_publish(p, final, t_origin=None, need_steps=True, copy=True,
+                                  stream_margin=RECOVERY_STREAM_MARGIN_S, attrs={
+            "complete": False, "stop_reason": "interrupted", "recovered": True, "fault": RECOVERED_FAULT})
+        return None, info
+    except TrialDataMissing as e:
+        return str(e), {}
+    except (OSError, KeyError, ValueError, RuntimeError, TypeError) as e:
         return (str(e).splitlines()[0] if str(e) else type(e).__name__)[:120], {}
 
 

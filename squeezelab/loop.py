@@ -264,7 +264,8 @@ class ControlLoop:
             if problem:
                 return PhaseResult("fault", steps, problem)
             if recorder is not None and recorder.writer.failed:
-                return PhaseResult("fault", steps, "the trial file could not be written")
+                # one line: the disk's reason, or "the writer cannot keep up: N chunks behind"
+                return PhaseResult("fault", steps, recorder.writer.failure or "the trial file could not be written")
             obs, ages = self.observe(t0 - t_origin)
             reason = stop(obs)
             if reason is not None:

@@ -106,6 +106,8 @@ def merge_cmd(
     for dup, first in r.dropped:
         console.print(f"  dropped {escape(str(dup))}: the same trial as {escape(str(first))}", highlight=False,
                       soft_wrap=True)
+    for note in r.notes:
+        console.print(f"  note: {escape(note)}", highlight=False, soft_wrap=True)
     _left_out(r.left_out)
     return 0
 

@@ -93,11 +93,9 @@ class TrialRef:
 def _consistent(f: h5py.File, path: Path) -> int:
     """The number of steps of an open trial file, or EpisodeError naming what is inconsistent.
 
-    The reader's own check (:func:`squeezelab.episodes.check_trial_file`) comes first where
-    it exists; these shape and type checks hold without it (they read no data)."""
-    check = getattr(_episodes, "check_trial_file", None)   # being added to episodes.py (issue 24)
-    if check is not None:
-        check(f, path)
+    The reader's own check (:func:`squeezelab.episodes.check_trial_file`) comes first; these
+    shape and type checks of what an export reads follow it (they read no data)."""
+    _episodes.check_trial_file(f, path)
     for name in (TIME, PRESSURE):
         obj = f.get(name)
         if obj is None:

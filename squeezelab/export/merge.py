@@ -44,7 +44,8 @@ import numpy as np
 from squeezelab import SCHEMA_VERSION, __version__
 from squeezelab.episodes import (
     AGE, BOTTLE_TIME, SCALE_TIME, SOURCE_ATTRS, TIME, TIMING_ACTUAL, TIMING_COMPUTE, TIMING_SCHEDULED,
-    TIMING_TICK, EpisodeError, episode_name, manifest_entry, open_episode, read_manifest, write_manifest,
+    TIMING_TICK, EpisodeError, episode_name, manifest_entry, open_episode, read_manifest, rebuild_manifest,
+    write_manifest,
 )
 from squeezelab.export import (
     ExportError, TrialRef, camera_label, find_trials, h5_file, output_folder,
@@ -73,6 +74,8 @@ class MergeResult:
     dropped: list[tuple[Path, Path]] = field(default_factory=list)
     #: (file, reason): unreadable or inconsistent trial files, not merged
     left_out: list[tuple[Path, str]] = field(default_factory=list)
+    #: what the merge noticed and worked around (a source's damaged manifest rebuilt from its files)
+    notes: list[str] = field(default_factory=list)
 
 
 def _digest_value(h, v: Any) -> None:
@@ -164,6 +167,7 @@ def merge(inputs: Iterable[str | Path], out: str | Path, *, overwrite: bool = Fa
           drop_duplicates: bool = False, progress: Callable[[int, int, Path], None] | None = None,
           on_drop: Callable[[Path, Path], None] | None = None) -> MergeResult:
     t_start = time.perf_counter()
+    notes: list[str] = []
     inputs = [inputs] if isinstance(inputs, (str, Path)) else list(inputs)
     out = Path(out)
     with output_folder(out, overwrite=overwrite, inputs=inputs) as root:
@@ -215,7 +219,11 @@ def merge(inputs: Iterable[str | Path], out: str | Path, *, overwrite: bool = Fa
         manifests: dict[Path, dict[str, Any]] = {}
         for r in refs:
             if r.folder not in manifests:
-                manifests[r.folder] = read_manifest(r.folder)
+                try:
+                    manifests[r.folder] = read_manifest(r.folder)
+                except EpisodeError as e:      # a damaged manifest: the trial files are the truth
+                    manifests[r.folder], _ = rebuild_manifest(r.folder)
+                    notes.append(f"{e}; its trials are merged from their files (their runs are unknown)")
 
         bottles: dict[tuple[str, Any], int] = {}
         entries: list[dict[str, Any]] = []
@@ -275,5 +283,5 @@ def merge(inputs: Iterable[str | Path], out: str | Path, *, overwrite: bool = Fa
                     "dropped_duplicates": [{"file": str(p), "same_as": str(q)} for p, q in dropped]}
         manifest["schema_version"] = int(manifest["schema_version"])
         write_manifest(root, manifest)
-    return MergeResult(out=out, trials=len(entries), sources=list(sources.values()),
+    return MergeResult(out=out, trials=len(entries), sources=list(sources.values()), notes=notes,
                        seconds=time.perf_counter() - t_start, dropped=dropped, left_out=left_out)
