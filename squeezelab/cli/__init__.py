@@ -42,16 +42,14 @@ app.add_typer(sim_app, name="sim")
 
 
 def _register() -> None:
-    # Importing a command module registers its commands on `app`.
-    from squeezelab.cli import collect, config_cmd, sim_cmd  # noqa: F401
-    import importlib
+    """Import every command module: importing one registers its commands on :data:`app`.
 
-    for optional in ("score", "train", "devices", "teleop", "reproduce", "trigger", "export", "fakelab", "tune"):
-        try:
-            importlib.import_module(f"squeezelab.cli.{optional}")
-        except ModuleNotFoundError as e:
-            if e.name != f"squeezelab.cli.{optional}":
-                raise
+    The list is explicit and complete; each module imports its heavy dependencies (torch,
+    matplotlib, an SDK) only inside its commands, so a missing extra is a one-line hint when
+    that command runs, never a command that silently disappears."""
+    from squeezelab.cli import (  # noqa: F401
+        collect, config_cmd, devices, export, fakelab, reproduce, score, sim_cmd, train, trigger, tune,
+    )
 
 
 def _stop_signals_interrupt() -> None:
