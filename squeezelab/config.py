@@ -32,7 +32,7 @@ from typing import Annotated, Any, Iterable, Literal, Union
 
 from pydantic import Field, PrivateAttr, ValidationError, create_model, field_validator, model_validator
 
-from squeezelab import registry
+from squeezelab import paper, registry
 from squeezelab.registry import KINDS, DriverSpec
 from squeezelab.settings import (
     ConfigError, Finite, Fraction, Pair, Strict, describe_value, range_at,
@@ -153,18 +153,19 @@ DAY_S = 86_400.0
 
 class ProtocolConfig(Strict):
     rate_hz: Finite(ge=1, le=1000) = Field(
-        15.0, description="control loop rate (Hz); 1 Hz cannot regulate a squeeze, above 1 kHz outruns every "
+        paper.CONTROL_HZ, description="control loop rate (Hz); 1 Hz cannot regulate a squeeze, above 1 kHz outruns every "
                           "sensor of the rig (the pressure streams at 50 Hz) and the trial writer")
     squeeze_speed_mm_s: Finite(gt=0, le=200) = Field(
-        5.0, description="closing speed to P_init (mm/s); 200 mm/s is faster than any small electric gripper")
+        paper.SQUEEZE_SPEED_MM_S, description="closing speed to P_init (mm/s); 200 mm/s is faster than any small electric gripper")
     s_max_g: Finite(gt=0, le=10_000) = Field(
-        25.0, description="the trial ends at this scale weight (g); 10 kg is beyond a lab scale for drops")
+        paper.S_MAX_G, description="the trial ends at this scale weight (g); 10 kg is beyond a lab scale for drops")
     max_duration_s: Finite(gt=0, le=DAY_S) = Field(60.0, description="longest trial (s); at most a day")
     p_init: Literal["random", "rest"] = Field(
         "random", description="random: uniform in p_init_window_pa around P_rest; rest: start from P_rest"
     )
     p_init_window_pa: Pair(ge=-MAX_RELATIVE_PA, le=MAX_RELATIVE_PA) = Field(
-        (-2500.0, 2500.0), description="[low, high] Pa around P_rest; at most 1 bar either way")
+        (-paper.P_INIT_WINDOW_PA / 2, paper.P_INIT_WINDOW_PA / 2),
+        description="[low, high] Pa around P_rest; at most 1 bar either way")
     grasp_width_mm: Finite(gt=0, le=MAX_OPENING_MM) | None = Field(
         None, description="opening of the loose grasp; unset: the bottle's diameter + grasp_clearance_mm "
                           "(read it as Config.grasp_width_mm); checked against the bottle")
@@ -193,7 +194,7 @@ class SafetyConfig(Strict):
     """Limits that hold whatever the agent says (enforced in the gripper layer)."""
 
     w_min_mm: Finite(gt=0, le=MAX_OPENING_MM) = Field(
-        20.0, description="minimum opening W_min; also a stop condition (narrower than the grasp)")
+        paper.W_MIN_MM, description="minimum opening W_min; also a stop condition (narrower than the grasp)")
     max_step_mm: Finite(gt=0, le=100) = Field(
         0.6, description="largest move per control cycle (mm); 100 mm is more than a gripper's stroke")
     max_speed_mm_s: Finite(gt=0, le=1000) = Field(
@@ -211,7 +212,7 @@ class PIConfig(Strict):
     ki_mm_pa_s: Finite(ge=0, le=1) = Field(2.0e-3, description="integral gain (mm/(Pa s)), >= 0")
     alpha: Fraction = Field(0.95, description="integral back-off per step (1: none)")
     setpoint_offset_pa: Finite(gt=0, le=MAX_RELATIVE_PA) = Field(
-        1200.0, description="setpoint above P_rest (Pa); at P_rest or below nothing flows")
+        paper.SETPOINT_OFFSET_PA, description="setpoint above P_rest (Pa); at P_rest or below nothing flows")
 
     @model_validator(mode="after")
     def _some_gain(self) -> "PIConfig":
@@ -242,7 +243,7 @@ class ACTConfig(Strict):
     # observation and action
     # The sizes' upper ends are far above what fits a GPU's memory, yet stop a typo (1e9 layers)
     # before a run allocates: 16k wide, 256 heads, 64 layers, images of 4096 px a side.
-    chunk_size: int = Field(10, ge=1, le=1000, description="actions predicted per forward pass")
+    chunk_size: int = Field(paper.ACT_CHUNK, ge=1, le=1000, description="actions predicted per forward pass")
     image_size: tuple[Annotated[int, Field(ge=16, le=4096)], Annotated[int, Field(ge=16, le=4096)]] | None = Field(
         None, description="model input [height, width], each 16..4096 px; None: the camera's own size (no resizing)")
     # architecture
@@ -331,8 +332,8 @@ class TeleopConfig(Strict):
 class ManualConfig(Strict):
     """Manual trials: people squeeze the instrumented bottle by hand (protocols/manual.py)."""
 
-    trial_s: Finite(gt=0, le=3600) = Field(10.0, description="length of one manual trial (s; at most an hour)")
-    people: int = Field(5, ge=1, le=1000, description="people, each with a full bottle, when --people is not given")
+    trial_s: Finite(gt=0, le=3600) = Field(paper.MANUAL_TRIAL_S, description="length of one manual trial (s; at most an hour)")
+    people: int = Field(paper.MANUAL_PEOPLE, ge=1, le=1000, description="people, each with a full bottle, when --people is not given")
     poll_s: Finite(gt=0, le=0.5) = Field(
         0.05, description="how often the recorder collects the bottle's notifications (s)")
 
