@@ -182,6 +182,39 @@ def find_trials(inputs: Iterable[str | Path]) -> tuple[list[TrialRef], list[tupl
     return refs, broken
 
 
+def select_trials(refs: list[TrialRef], include_incomplete: bool) -> tuple[list[TrialRef], list[tuple[Path, str]]]:
+    keep, left = [], []
+    seen: dict[Path, Path] = {}
+    for r in refs:
+        real = r.path.resolve()
+        if real in seen:
+            raise ExportError(f"{r.path}: the same trial file is given twice")
+        seen[real] = r.path
+        if not r.has_gripper:
+            left.append((r.path, "no gripper data (manual trial): no state or action"))
+        elif r.steps == 0:
+            left.append((r.path, "no steps"))
+        elif not r.complete and not include_incomplete:
+            left.append((r.path, f"complete = False (stop reason: {r.attrs.get('stop_reason', '?')}); "
+                                 "--include-incomplete keeps it"))
+        else:
+            keep.append(r)
+    return keep, left
+
+
+def trials_to_export(inputs: Iterable[str | Path], include_incomplete: bool) -> tuple[list[TrialRef],
+                                                                                 list[tuple[Path, str]]]:
+    """The trials an export writes and the (file, reason) of every one it leaves out (broken
+    files first); no trial at all is an :class:`ExportError` naming the first left out."""
+    found, broken = find_trials(inputs)
+    refs, left_out = select_trials(found, include_incomplete)
+    left_out = broken + left_out
+    if not refs:
+        raise ExportError("no trials to export" + (f" ({len(left_out)} left out: {left_out[0][0]}: {left_out[0][1]})"
+                                                   if left_out else ""))
+    return refs, left_out
+
+
 def camera_label(shape: tuple[int, int] | None) -> str:
     return "no camera" if shape is None else f"{shape[0]}x{shape[1]}"
 

@@ -53,9 +53,8 @@ from squeezelab.episodes import (
     ACT_IS_PAD, ACT_QVEL, ACTION, IMAGE_CAM, PHASE, PRESSURE, QPOS, STATE_DIM, TIME, read_episode,
 )
 from squeezelab.export import (
-    ExportError, check_finite, find_trials, finite_or_none, h5_file, one_value, output_folder, write_json,
+    ExportError, check_finite, finite_or_none, h5_file, one_value, output_folder, trials_to_export, write_json,
 )
-from squeezelab.export.lerobot import select_trials
 from squeezelab.metrics import sigma
 
 QVEL = ACT_QVEL
@@ -106,12 +105,7 @@ def export_act(
     t_start = time.perf_counter()
     inputs = [inputs] if isinstance(inputs, (str, Path)) else list(inputs)
     with output_folder(out, overwrite=overwrite, inputs=inputs) as root:
-        found, broken = find_trials(inputs)
-        refs, left_out = select_trials(found, include_incomplete)
-        left_out = broken + left_out
-        if not refs:
-            raise ExportError("no trials to export" + (f" ({len(left_out)} left out: {left_out[0][0]}: {left_out[0][1]})"
-                                                       if left_out else ""))
+        refs, left_out = trials_to_export(inputs, include_incomplete)
         rate = one_value(refs, "control rate", lambda r: r.rate_hz)
         image_shape = one_value(refs, "camera size", lambda r: r.image_shape)
         steps = [r.steps for r in refs]

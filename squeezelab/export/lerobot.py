@@ -61,7 +61,7 @@ from squeezelab.episodes import (
     read_episode,
 )
 from squeezelab.export import (
-    ExportError, TrialRef, check_finite, find_trials, finite_or_none, one_value, output_folder, write_json,
+    ExportError, TrialRef, check_finite, finite_or_none, one_value, output_folder, trials_to_export, write_json,
 )
 from squeezelab.metrics import scale_fit, sigma
 
@@ -327,26 +327,6 @@ class LeRobotExport:
     seconds: float = 0.0
 
 
-def select_trials(refs: list[TrialRef], include_incomplete: bool) -> tuple[list[TrialRef], list[tuple[Path, str]]]:
-    keep, left = [], []
-    seen: dict[Path, Path] = {}
-    for r in refs:
-        real = r.path.resolve()
-        if real in seen:
-            raise ExportError(f"{r.path}: the same trial file is given twice")
-        seen[real] = r.path
-        if not r.has_gripper:
-            left.append((r.path, "no gripper data (manual trial): no state or action"))
-        elif r.steps == 0:
-            left.append((r.path, "no steps"))
-        elif not r.complete and not include_incomplete:
-            left.append((r.path, f"complete = False (stop reason: {r.attrs.get('stop_reason', '?')}); "
-                                 "--include-incomplete keeps it"))
-        else:
-            keep.append(r)
-    return keep, left
-
-
 ACTION_MODES = {"move+width": ["move_mm", "command_width_mm"], "move": ["move_mm"]}
 
 
@@ -551,12 +531,7 @@ def export_lerobot(
     if action not in ACTION_MODES:
         raise ExportError(f"--action must be one of {', '.join(ACTION_MODES)}, not {action!r}")
     with output_folder(out, overwrite=overwrite, inputs=inputs) as root:
-        found, broken = find_trials(inputs)
-        refs, left_out = select_trials(found, include_incomplete)
-        left_out = broken + left_out
-        if not refs:
-            raise ExportError("no trials to export" + (f" ({len(left_out)} left out: {left_out[0][0]}: {left_out[0][1]})"
-                                                       if left_out else ""))
+        refs, left_out = trials_to_export(inputs, include_incomplete)
         rate = one_value(refs, "control rate", lambda r: r.rate_hz)
         if abs(rate - round(rate)) > 1e-9 or round(rate) <= 0:
             raise ExportError(f"LeRobot needs a whole number of frames per second; the trials run at {rate:g} Hz")
