@@ -22,6 +22,16 @@ run on a tiny tmpfs (``unshare -m``, needs root) -- and prints one line:
 * **exit code** -- the command's (in-process rows: what ``collect`` would return,
   :func:`squeezelab.display.report_outcome`).
 
+The other writers' rows run ``squeezelab train``, ``export``, ``merge`` and ``view`` as
+subprocesses: SIGKILL half-way through a save of ``last.pt`` and then ``--resume``;
+SIGTERM / SIGHUP mid-training (``last.pt`` saved, exit 0); SIGKILL during an export or a
+merge (nothing under the final name, the same command again succeeds); a second export or
+merge -- and for merge a ``collect`` -- into the same ``--out`` while the first runs (the
+first is paused with SIGSTOP while it holds its lock, so they meet it mid-run: refused,
+exit 2, naming it), then one into the finished folder without ``--overwrite`` (refused);
+``view --save`` on a full tmpfs (one line, exit 1, no ``.rrd`` under its name).  There
+"end state" says what the command did, "files intact" what its output holds.
+
 A row is ``PASS`` when it ends safe, intact, with nothing lost and the exit code
 expected for it.  Everything talks to loopback only.  docs/reliability.md holds
 the table as measured.
@@ -1039,6 +1049,360 @@ def row_second_writer(work: Path, quick: bool) -> Row:
 
 
 # ---------------------------------------------------------------------------
+# The other writers: train, export, merge, view (subprocesses of the real CLI)
+# ---------------------------------------------------------------------------
+
+#: A tiny ACT (as ACTConfig.tiny, tests/fakes/act.py): a validation (best.pt) and a last.pt every 2 steps.
+TINY_ACT = ["--set", "agents.act.dim_model=32", "--set", "agents.act.n_heads=2",
+            "--set", "agents.act.dim_feedforward=64", "--set", "agents.act.n_encoder_layers=1",
+            "--set", "agents.act.n_decoder_layers=1", "--set", "agents.act.n_vae_encoder_layers=1",
+            "--set", "agents.act.latent_dim=4", "--set", "agents.act.batch_size=4", "--set", "agents.act.val_every=2",
+            "--set", "agents.act.val_batches=1", "--set", "agents.act.save_every=2", "--set", "agents.act.dropout=0.0"]
+SMALL_CAMERA = ["--set", "rig.camera.height=24", "--set", "rig.camera.width=32", "--set", "protocol.max_duration_s=12"]
+
+
+def _cli(*args: str) -> list[str]:
+    return [PY, "-m", "squeezelab", *args]
+
+
+def _shared_data(work: Path, name: str, trials: int, extra: list[str], seed: int = 0) -> Path:
+    """A dataset the rows below share (collected once per matrix run, beside the rows' folders)."""
+    d = work.parent / f"_data_{name}"
+    if not (d / "manifest.json").exists():
+        shutil.rmtree(d, ignore_errors=True)
+        p = subprocess.run(_cli("collect", "--agent", "pi", "--trials", str(trials), "--quiet", "--seed", str(seed),
+                                "--out", str(d), *extra), check=False, capture_output=True, text=True, timeout=600)
+        if p.returncode != 0:
+            raise RuntimeError(f"could not collect the shared dataset {d}: {(p.stdout + p.stderr).strip()[-200:]}")
+    return d
+
+
+def _temporaries(out: Path) -> list[str]:
+    """What a writer of ``out`` keeps beside it while it runs (its temporary), its lock aside."""
+    if not out.parent.exists():
+        return []
+    return sorted(p.name for p in out.parent.iterdir()
+                  if p.name.startswith("." + out.name) and not p.name.endswith(".lock"))
+
+
+def _hidden(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir() if p.name.startswith(".") and not p.name.endswith(".lock")) \
+        if folder.is_dir() else []
+
+
+def _one_line(text: str) -> tuple[bool, str]:
+    """(no traceback and at most two lines, the message) -- a failure is one line of our own."""
+    lines = [ln for ln in text.strip().splitlines() if ln.strip()]
+    return "Traceback" not in text and len(lines) <= 2, (lines[-1] if lines else "")[:160]
+
+
+def _wait_fine(cond: Callable[[], bool], timeout: float, proc: subprocess.Popen | None = None) -> bool:
+    """Poll every 5 ms (a save of last.pt lasts a few hundred ms); False on timeout or when ``proc`` ends."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        if proc is not None and proc.poll() is not None:
+            return False
+        time.sleep(0.005)
+    return False
+
+
+def _checkpoints(ck: Path) -> tuple[dict[str, Any], list[str]]:
+    """Each of best.pt / last.pt: its step, or why it does not load (squeezelab's loader, which checks the hash)."""
+    from squeezelab.agents.act.checkpoint import CheckpointError, load_checkpoint
+
+    got: dict[str, Any] = {}
+    probs: list[str] = []
+    for name in ("best.pt", "last.pt"):
+        p = ck / name
+        if not p.exists():
+            continue
+        try:
+            got[name] = int(load_checkpoint(p).meta.get("step", -1))
+        except CheckpointError as e:
+            got[name] = None
+            probs.append(str(e)[:160])
+    left = _hidden(ck)
+    if left:
+        probs.append("left behind: " + ", ".join(left))
+    return got, probs
+
+
+def _ck_files(got: dict[str, Any], probs: list[str]) -> str:
+    s = ", ".join(f"{n} step {v}" if v is not None else f"{n} DOES NOT LOAD" for n, v in got.items()) or "no checkpoint"
+    return ("yes: " if not probs else "NO: ") + s + (" -- " + "; ".join(probs) if probs else "")
+
+
+def row_train_sigkill(work: Path, quick: bool) -> Row:
+    row = Row("train_sigkill", "SIGKILL half-way through train's second save of last.pt (tiny ACT, 4 steps, "
+                               "saves every 2), then train --resume")
+    data = _shared_data(work, "act", 3, SMALL_CAMERA)
+    ck = work / "ck"
+    t0 = time.monotonic()
+    proc = subprocess.Popen(_cli("train", str(data), "--out", str(ck), "--steps", "4", "--quiet", *TINY_ACT),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    def saving() -> bool:        # last.pt is there (step 2), and the temporary of the next one is 1 MB on
+        if not (ck / "last.pt").exists():
+            return False
+        for p in ck.iterdir():
+            try:
+                if p.name.startswith(".last.pt") and p.stat().st_size > 1_000_000:
+                    return True
+            except OSError:
+                pass
+        return False
+
+    if not _wait_fine(saving, 300, proc):
+        proc.kill()
+        out = proc.communicate()[0]
+        row.error = f"train never started to save last.pt (rc {proc.returncode}): {out.strip()[-160:]}"
+        return row
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate(timeout=30)
+    left = sorted(p.name for p in ck.iterdir())
+    sizes = {p.name: p.stat().st_size for p in ck.iterdir() if p.is_file()}
+    before, _ = _checkpoints(ck)
+    resume = bool(before)
+    args = ["train", str(data), "--out", str(ck), "--steps", "4", "--quiet"]
+    args += ["--resume"] if resume else TINY_ACT
+    p2 = subprocess.run(_cli(*args), check=False, capture_output=True, text=True, timeout=600)
+    row.wall_s = time.monotonic() - t0
+    row.exit_code = p2.returncode
+    got, probs = _checkpoints(ck)
+    row.intact = not probs and "last.pt" in got and "best.pt" in got
+    row.files = _ck_files(got, probs)
+    row.safe = p2.returncode == 0 and got.get("last.pt") == 4
+    row.lost = 0 if all(got.get(n) is not None for n in before) else 1
+    tmp = [f"{n} ({sizes.get(n, 0) / 1e6:.0f} MB)" for n in left if n.startswith(".")]
+    row.end_state = (f"killed: left {', '.join(left)}" + (f"; temporaries {', '.join(tmp)}" if tmp else "")
+                     + f"; then {'train --resume' if resume else 'the same command'}: rc {p2.returncode}, "
+                     f"last.pt at step {got.get('last.pt')}")
+    if any(v is None for v in before.values()):       # a published checkpoint must survive the kill whole
+        row.intact = False
+        row.notes.append("after the kill: " + _ck_files(before, []))
+    if p2.returncode != 0:
+        row.notes.append(f"the restart said: {_one_line(p2.stdout + p2.stderr)[1]}")
+    return row
+
+
+def _train_signal_row(name: str, sig: int, work: Path) -> Row:
+    row = Row(name, f"{signal.Signals(sig).name} during train (tiny ACT, 40 steps), after its first best.pt")
+    data = _shared_data(work, "act", 3, SMALL_CAMERA)
+    ck = work / "ck"
+    t0 = time.monotonic()
+    proc = subprocess.Popen(_cli("train", str(data), "--out", str(ck), "--steps", "40", "--quiet", *TINY_ACT),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    if not _wait_fine(lambda: (ck / "best.pt").exists(), 300, proc):
+        proc.kill()
+        out = proc.communicate()[0]
+        row.error = f"no best.pt within 300 s (rc {proc.returncode}): {out.strip()[-160:]}"
+        return row
+    t_sig = time.monotonic()
+    proc.send_signal(sig)
+    try:
+        out, _ = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+        row.notes.append("did not exit within 120 s of the signal")
+    row.detected_ms = (time.monotonic() - t_sig) * 1e3
+    row.wall_s = time.monotonic() - t0
+    row.exit_code = proc.returncode
+    got, probs = _checkpoints(ck)
+    row.intact = not probs and got.get("last.pt") is not None
+    row.files = _ck_files(got, probs)
+    step = got.get("last.pt")
+    row.safe = step is not None and 2 <= step < 40 and "Traceback" not in out
+    row.lost = 0
+    stopped = next((ln for ln in out.splitlines() if "stopped" in ln), "")
+    row.end_state = f"rc {proc.returncode}; last.pt at step {step}; said: {stopped.strip()[:100] or out.strip()[-100:]}"
+    if "Traceback" in out:
+        row.notes.append("a traceback was printed")
+    return row
+
+
+def row_train_sigterm(work: Path, quick: bool) -> Row:
+    return _train_signal_row("train_sigterm", signal.SIGTERM, work)
+
+
+def row_train_sighup(work: Path, quick: bool) -> Row:
+    return _train_signal_row("train_sighup", signal.SIGHUP, work)
+
+
+def _writer_cmd(kind: str, out: Path, work: Path) -> list[str]:
+    a = _shared_data(work, "a", 6, [])
+    if kind == "export":
+        return _cli("export", str(a), "--format", "act", "--out", str(out))
+    b = _shared_data(work, "b", 3, [], seed=1)
+    return _cli("merge", str(a), str(b), "--out", str(out))
+
+
+def _check_artefact(kind: str, out: Path) -> list[str]:
+    """The finished export or merge: trial files that open, and nothing of a run left beside it."""
+    import h5py
+
+    probs = []
+    files = sorted(out.glob("episode_*.hdf5")) if out.is_dir() else []
+    if not files:
+        probs.append(f"no trial files in {out.name}")
+    for p in files:
+        try:
+            with h5py.File(p, "r", locking=False):
+                pass
+        except OSError as e:
+            probs.append(f"{p.name} does not open ({str(e)[:60]})")
+    left = _temporaries(out) + _hidden(out)
+    if left:
+        probs.append("left behind: " + ", ".join(left))
+    return probs
+
+
+def _killed_writer_row(kind: str, work: Path) -> Row:
+    what = "export --format act of 6 trials" if kind == "export" else "merge of 6 + 3 trials"
+    row = Row(f"{kind}_sigkill", f"SIGKILL during {kind} ({what}), once its temporary is there; then the same "
+                                 f"command again")
+    out = work / "out"
+    cmd = _writer_cmd(kind, out, work)
+    t0 = time.monotonic()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    seen = _wait_fine(lambda: bool(_temporaries(out)), 120, proc)
+    if not seen:
+        proc.wait(timeout=120)
+        row.error = f"{kind} finished (rc {proc.returncode}) before its temporary was seen: nothing to kill"
+        return row
+    time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate(timeout=30)
+    temps = _temporaries(out)
+    final_after_kill = out.exists()
+    p2 = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=600)
+    row.wall_s = time.monotonic() - t0
+    row.exit_code = p2.returncode
+    probs = _check_artefact(kind, out)
+    row.intact = not final_after_kill and not probs
+    row.files = ("yes" if row.intact else "NO") + f": {len(list(out.glob('episode_*.hdf5')))} file(s)" + \
+        (" -- " + "; ".join(probs) if probs else "")
+    row.safe = not final_after_kill and p2.returncode == 0
+    row.lost = 0
+    under = "SOMETHING under the final name" if final_after_kill else "nothing under the final name"
+    row.end_state = (f"killed (rc {proc.returncode}): {under}"
+                     f", left {', '.join(temps) or 'nothing'} beside it; the same command again: rc {p2.returncode}"
+                     + (", the temporary cleaned" if temps and not _temporaries(out) else ""))
+    if p2.returncode != 0:
+        row.notes.append(f"the second run said: {_one_line(p2.stdout + p2.stderr)[1]}")
+    return row
+
+
+def _busy_writer_row(kind: str, work: Path) -> Row:
+    also = " and a collect into its --out" if kind == "merge" else ""
+    row = Row(f"{kind}_second", f"a second {kind} into the same --out while the first runs{also}; then {kind} into "
+                                f"the finished folder without --overwrite", expect_exit=(2,))
+    # detected after: the life of the refused second run
+    out = work / "out"
+    cmd = _writer_cmd(kind, out, work)
+    t0 = time.monotonic()
+    first = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    if not _wait_fine(lambda: bool(_temporaries(out)), 120, first):
+        first.wait(timeout=120)
+        row.error = f"the first {kind} finished (rc {first.returncode}) before the second could start"
+        return row
+    # The first is paused while it holds its lock (its temporary is there): the rivals meet it
+    # mid-run however fast it is on this machine, then it goes on.
+    os.kill(first.pid, signal.SIGSTOP)
+    try:
+        t1 = time.monotonic()
+        second = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=300)
+        row.detected_ms = (time.monotonic() - t1) * 1e3
+        rivals = [("second " + kind, second)]
+        if kind == "merge":
+            coll = subprocess.run(_cli("collect", "--agent", "pi", "--trials", "1", "--quiet", "--out", str(out)),
+                                  check=False, capture_output=True, text=True, timeout=300)
+            rivals.append(("collect", coll))
+    finally:
+        os.kill(first.pid, signal.SIGCONT)
+    out1 = first.communicate(timeout=300)[0]
+    third = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=300)
+    row.wall_s = time.monotonic() - t0
+    probs = _check_artefact(kind, out)
+    n = len(list(out.glob("episode_*.hdf5")))
+    want_n = 6 if kind == "export" else 9
+    if n != want_n:
+        probs.append(f"{n} trial files, the first {kind}'s {want_n} expected")
+    row.intact = not probs
+    row.files = ("yes" if row.intact else "NO") + f": {n} file(s)" + (" -- " + "; ".join(probs) if probs else "")
+    parts = []
+    ok = first.returncode == 0 and third.returncode == 2
+    for what, p in rivals:
+        text = p.stdout + p.stderr
+        named = f"pid {first.pid}" in text
+        one, line = _one_line(text)
+        parts.append(f"{what}: rc {p.returncode}, {'names' if named else 'does NOT name'} the holder")
+        row.notes.append(f"{what} said: {line}")
+        ok = ok and p.returncode == 2 and named and one
+    one3, line3 = _one_line(third.stdout + third.stderr)
+    row.notes.append(f"{kind} into the finished folder said: {line3}")
+    parts.append(f"first (paused meanwhile): rc {first.returncode}")
+    parts.append(f"{kind} into the finished folder: rc {third.returncode}")
+    row.end_state = "; ".join(parts)
+    row.exit_code = max([p.returncode for _, p in rivals] + [third.returncode])
+    row.safe = ok and one3
+    row.lost = 0
+    if "Traceback" in out1:
+        row.notes.append("the first printed a traceback")
+    return row
+
+
+def row_export_sigkill(work: Path, quick: bool) -> Row:
+    return _killed_writer_row("export", work)
+
+
+def row_export_second(work: Path, quick: bool) -> Row:
+    return _busy_writer_row("export", work)
+
+
+def row_merge_sigkill(work: Path, quick: bool) -> Row:
+    return _killed_writer_row("merge", work)
+
+
+def row_merge_second(work: Path, quick: bool) -> Row:
+    return _busy_writer_row("merge", work)
+
+
+def row_view_disk_full(work: Path, quick: bool) -> Row:
+    row = Row("view_disk_full", "view --save on a full disk (tmpfs 256 KiB, a 72x96 trial of ~4.7 MB)",
+              expect_exit=(1,))
+    a = _shared_data(work, "a", 6, [])
+    trial = sorted(a.glob("episode_*.hdf5"))[0]
+    mnt = work / "mnt"
+    mnt.mkdir(parents=True, exist_ok=True)
+    log = work / "log.txt"
+    listing = work / "listing.txt"
+    rrd = mnt / "trial.rrd"
+    inner = (f"mount -t tmpfs -o size=256k none {_q(str(mnt))} || exit 97; "
+             f"{' '.join(map(_q, _cli('view', str(trial), '--save', str(rrd))))} >{_q(str(log))} 2>&1; rc=$?; "
+             f"ls -A {_q(str(mnt))} >{_q(str(listing))}; exit $rc")
+    t0 = time.monotonic()
+    p = subprocess.run(["unshare", "-m", "sh", "-c", inner], check=False, capture_output=True, text=True, timeout=300)
+    row.wall_s = time.monotonic() - t0
+    if p.returncode == 97:
+        row.error = "mount not permitted (needs root and unshare -m)"
+        return row
+    text = log.read_text() if log.exists() else ""
+    left = [ln for ln in (listing.read_text().split() if listing.exists() else [])]
+    row.exit_code = p.returncode
+    one, line = _one_line(text)
+    row.intact = "trial.rrd" not in left and not [n for n in left if n.startswith(".") and not n.endswith(".lock")]
+    row.files = ("yes" if row.intact else "NO") + f": on the disk: {', '.join(left) or 'nothing'}"
+    row.safe = one and rrd.name in line            # one line of our own, naming the file
+    row.lost = 0
+    row.end_state = f"rc {p.returncode}; said: {line}" + ("" if one else " (NOT one line)")
+    if "Traceback" in text:
+        row.notes.append("a traceback was printed")
+    return row
+
+
+# ---------------------------------------------------------------------------
 # Rows with a real driver against its wire-level fake (real-time clock)
 # ---------------------------------------------------------------------------
 
@@ -1257,6 +1621,14 @@ ROWS: dict[str, Callable[[Path, bool], Row]] = {
     "sigkill_restart": row_sigkill_restart,
     "sigkill_flushed": row_sigkill_flushed,
     "second_writer": row_second_writer,
+    "train_sigkill": row_train_sigkill,
+    "train_sigterm": row_train_sigterm,
+    "train_sighup": row_train_sighup,
+    "export_sigkill": row_export_sigkill,
+    "export_second": row_export_second,
+    "merge_sigkill": row_merge_sigkill,
+    "merge_second": row_merge_second,
+    "view_disk_full": row_view_disk_full,
 }
 #: --quick: the in-process simulated rows and one signal (about 20 s)
 QUICK = ("ble_drop", "stale_scale", "trigger_unplugged", "policy_exception", "policy_nan", "sigterm",

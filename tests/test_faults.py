@@ -4,7 +4,8 @@ The whole matrix (about 3 minutes: real-time drivers against their fakes, signal
 SIGKILL and restart, a second writer) is ``benchmarks/faults.py``; here run the
 fast in-process rows on the simulated rig, one real driver against its fake, one
 signal, and -- where this process may mount a tmpfs (root, ``unshare -m``) -- the
-two full-disk rows.  About 35 s.
+two full-disk rows; of the other writers, a killed export, a merge met by a second
+merge and a collect, and ``view --save`` on a full disk.  About 60 s.
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ def test_simulated_device_and_policy_faults_end_safe_and_lose_nothing(name: str,
     assert row.detected_ms is not None and row.detected_ms >= 0
 
 
+@pytest.mark.realtime
 @pytest.mark.timeout(120)
 def test_a_cut_scale_cable_is_a_fault_at_once_and_the_run_goes_on(tmp_path: Path) -> None:
     # the real Kern driver on a pty, the rest of the rig simulated, real time
@@ -64,6 +66,7 @@ def test_a_cut_scale_cable_is_a_fault_at_once_and_the_run_goes_on(tmp_path: Path
     assert row.detected_ms is not None and row.detected_ms < 1000      # not the 1.5 s staleness limit
 
 
+@pytest.mark.realtime
 @pytest.mark.timeout(120)
 def test_sigterm_mid_trial_keeps_the_trial_and_exits_0(tmp_path: Path) -> None:
     row = faults.run_row("sigterm", tmp_path, quick=True)
@@ -71,6 +74,7 @@ def test_sigterm_mid_trial_keeps_the_trial_and_exits_0(tmp_path: Path) -> None:
     assert row.end_state.startswith("interrupted")
 
 
+@pytest.mark.e2e
 @pytest.mark.timeout(120)
 @pytest.mark.skipif(not _can_mount(), reason="needs root and unshare -m to mount a small tmpfs")
 @pytest.mark.parametrize("name", ["disk_full_trial", "disk_full_manifest"])
@@ -78,3 +82,27 @@ def test_a_full_disk_stops_safely_and_says_what_was_lost(name: str, tmp_path: Pa
     row = faults.run_row(name, tmp_path, quick=True)
     _check(row)
     assert row.exit_code == 1
+
+
+@pytest.mark.e2e
+@pytest.mark.timeout(150)
+@pytest.mark.parametrize("name", ["export_sigkill", "merge_second"])
+def test_export_and_merge_publish_whole_or_nothing_and_refuse_a_busy_out(name: str, tmp_path: Path) -> None:
+    # export killed mid-run: nothing under the final name, the next run cleans up and succeeds;
+    # merge: a second merge and a collect into its --out while it runs are refused (exit 2, naming it)
+    row = faults.run_row(name, tmp_path, quick=True)
+    _check(row)
+    if name == "export_sigkill":
+        assert "nothing under the final name" in row.end_state and "rc 0" in row.end_state
+    else:
+        assert "second merge: rc 2, names the holder" in row.end_state
+        assert "collect: rc 2, names the holder" in row.end_state
+
+
+@pytest.mark.e2e
+@pytest.mark.timeout(120)
+@pytest.mark.skipif(not _can_mount(), reason="needs root and unshare -m to mount a small tmpfs")
+def test_view_save_on_a_full_disk_is_one_line_and_leaves_no_rrd(tmp_path: Path) -> None:
+    row = faults.run_row("view_disk_full", tmp_path, quick=True)
+    _check(row)
+    assert row.exit_code == 1 and "trial.rrd" in row.end_state
