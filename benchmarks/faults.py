@@ -809,7 +809,8 @@ def row_disk_full_manifest(work: Path, quick: bool) -> Row:
         return r
     # exactly the lock, the run's first manifest and trial 0's file: the manifest's update after
     # trial 0 (a temp file, renamed over it) finds no free page
-    size_k = (use.get(".lock", 4096) + use.get("manifest.json", 4096) + e0) // 1024
+    # (+ 4 KiB: the output lock beside the folder, PARENT/.ds.lock, which the probe does not list)
+    size_k = (4096 + use.get(".lock", 4096) + use.get("manifest.json", 4096) + e0) // 1024
     row = _disk_row("disk_full_manifest", f"disk full at manifest time (tmpfs {size_k} KiB: trial 0's file fits, "
                     f"the manifest update after it does not; then room again and the next start)", work, size_k,
                     trials=2, restart=True)

@@ -60,6 +60,7 @@ the steps' span): an inconsistent file is refused by name.
 from __future__ import annotations
 
 import errno
+import contextlib
 import hashlib
 import json
 import math
@@ -69,7 +70,7 @@ import re
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Iterable, Iterator, Sequence
 
 import h5py
 import numpy as np
@@ -346,6 +347,7 @@ class EpisodeWriter:
         self.error: BaseException | None = None
         self.steps = 0          # steps written to the file (writer thread)
         self._ds: dict[str, h5py.Dataset] = {}
+        self._vfd: int | None = None
         self._thread = threading.Thread(target=self._run, name=f"writer-{self.path.name}", daemon=True)
         self._thread.start()
 
@@ -449,6 +451,7 @@ class EpisodeWriter:
             # forked while the file is open and outlive the writer, so that the finished
             # file then fails to open ("unable to lock file").
             f = h5py.File(self.tmp, "w", libver=("v108", "latest"), locking=False)
+            self._vfd = _vfd_handle(f)      # kept: a failed close can leave f.id invalid, the fd open
             self._init_file(f)
             f.flush()           # from here on, a killed run leaves a file the next start can read
             while True:
@@ -465,6 +468,8 @@ class EpisodeWriter:
                     return
                 elif kind == "finish":
                     stop_reason, complete, t_origin, attrs = item
+                    f.flush()           # a full disk fails here, while the file is whole in the library
+                    self._ds.clear()
                     f.close()           # the .partial is not written again (but on a full disk)
                     f = None
                     finish_and_publish(self.tmp, self.path, t_origin=t_origin,
@@ -476,12 +481,12 @@ class EpisodeWriter:
                 # The file is dropped anyway (below).  On a full disk HDF5 cannot write what
                 # it still holds (metadata, cached chunks): its close fails, the file stays
                 # open in the library and the interpreter segfaults at exit (rc 139).  So
-                # its last writes go to /dev/null, and the close succeeds.
-                _discard_writes(f)
-                try:
-                    f.close()
-                except Exception:  # noqa: BLE001
-                    pass
+                # its last writes go to /dev/null (through the descriptor noted at the open:
+                # a close that failed half-way leaves f.id invalid), the datasets' own ids
+                # are dropped first, and the close succeeds.
+                _discard_fd(self._vfd)          # first: dropping a dataset's id may write too
+                self._ds.clear()
+                abandon(f, self._vfd)
             # A file that could not be written whole is not kept half-written: the
             # trial is reported lost (by the protocol), never left as a stray temp file.
             if not isinstance(e, FileExistsError):
@@ -548,20 +553,70 @@ class EpisodeWriter:
             ds[n0:n1] = np.asarray(vals, dtype=ds.dtype)
 
 
-def _discard_writes(f: h5py.File) -> None:
-    """Point the descriptor of ``f`` (sec2 driver) at /dev/null: what HDF5 still writes is dropped."""
+def _vfd_handle(f: h5py.File) -> int | None:
+    """The operating system's descriptor of an open HDF5 file (sec2 driver), or None."""
     try:
         fd = f.id.get_vfd_handle()
-        null = os.open(os.devnull, os.O_RDWR)
-    except Exception:  # noqa: BLE001 - not a plain file descriptor: nothing to do
+    except Exception:  # noqa: BLE001 - not a plain file descriptor
+        return None
+    return fd if isinstance(fd, int) and fd >= 0 else None
+
+
+def _discard_fd(fd: int | None) -> None:
+    """Point descriptor ``fd`` at /dev/null: what HDF5 still writes through it is dropped."""
+    if fd is None:
         return
     try:
-        if isinstance(fd, int) and fd >= 0:
-            os.dup2(null, fd)
+        null = os.open(os.devnull, os.O_RDWR)
+    except OSError:
+        return
+    try:
+        os.dup2(null, fd)
     except OSError:
         pass
     finally:
         os.close(null)
+
+
+def discard_writes(f: h5py.File) -> None:
+    """Point the descriptor of ``f`` (sec2 driver) at /dev/null: what HDF5 still writes is
+    dropped, so that a file whose close would fail (a full disk) closes.  Without it the file
+    stays open in the library and the interpreter segfaults at exit (rc 139)."""
+    _discard_fd(_vfd_handle(f))
+
+
+_discard_writes = discard_writes
+
+
+def abandon(f: h5py.File, fd: int | None) -> None:
+    """Close ``f`` after a failed write: its last writes go to /dev/null through ``fd`` (noted
+    at the open: a close that failed half-way leaves ``f.id`` invalid but the file open in the
+    library), so the close succeeds and the interpreter does not crash at exit."""
+    _discard_fd(fd)
+    try:
+        f.close()
+    except Exception:  # noqa: BLE001 - nothing more can be done with it
+        pass
+
+
+@contextlib.contextmanager
+def h5_writing(path: str | Path, mode: str, **kw: Any) -> Iterator[h5py.File]:
+    """An HDF5 file opened for writing, flushed and closed at the end of the block; when a
+    write, the flush or the close fails (a full disk) it is :func:`abandon`-ed and the error
+    goes on.  ``locking=False``: one writer per output is the output lock's job."""
+    f = h5py.File(path, mode, locking=False, **kw)
+    fd = _vfd_handle(f)
+    try:
+        yield f
+        f.flush()
+    except BaseException:
+        abandon(f, fd)
+        raise
+    try:
+        f.close()
+    except Exception:
+        abandon(f, fd)
+        raise
 
 
 def _rename_no_replace(src: Path, dst: Path) -> None:
@@ -702,8 +757,7 @@ def finish_trial_file(src: str | Path, dst: str | Path, *, t_origin: float | Non
         f.visititems(lambda name, obj: names.append(name) if isinstance(obj, h5py.Dataset)
                      and not name.startswith(_SHIFT_GROUP + "/") else None)
         names += [name for name in src_of if name not in names]     # moved out, not yet back
-        g = h5py.File(dst, "w", libver=("v108", "latest"), locking=False)
-        try:
+        with h5_writing(dst, "w", libver=("v108", "latest")) as g:
             for k, v in f.attrs.items():
                 g.attrs[k] = v
             for name in names:
@@ -738,16 +792,6 @@ def finish_trial_file(src: str | Path, dst: str | Path, *, t_origin: float | Non
             g.attrs[FINALISED] = True       # last: a file with it is whole
             g.flush()
             out_attrs = {k: v for k, v in _decoded_attrs(g).items() if k != "config"}
-        except BaseException:
-            # A failed write (a full disk) leaves HDF5 unable to close the file, and the
-            # interpreter would crash at exit: what it still writes goes to /dev/null.
-            _discard_writes(g)
-            try:
-                g.close()
-            except Exception:  # noqa: BLE001
-                pass
-            raise
-        g.close()
     _fsync(dst)
     return {"attrs": out_attrs, "steps": n, "cut": cut}
 
@@ -797,12 +841,18 @@ def shift_in_place(f: h5py.File, t_origin: float) -> float:
         if _SHIFT_GROUP in f:
             del f[_SHIFT_GROUP]
         g = f.create_group(_SHIFT_GROUP)
+        made = []
         for name in _TIME_COLUMNS:
             if name in f:
                 ds = f[name]
-                g.create_dataset(_flat(name), data=np.asarray(ds[...], dtype=ds.dtype) - t_origin,
-                                 maxshape=(None,) + ds.shape[1:], chunks=ds.chunks if ds.chunks else True)
+                made.append(g.create_dataset(_flat(name), data=np.asarray(ds[...], dtype=ds.dtype) - t_origin,
+                                             maxshape=(None,) + ds.shape[1:], chunks=ds.chunks if ds.chunks else True))
+        # The new datasets are held open until this flush: a dataset dropped earlier writes its
+        # header when its id is released, and h5py only prints a failure there (a full disk)
+        # -- the next HDF5 call on the damaged file then crashes the process.  Written by the
+        # flush, a failure is an exception, and the file is abandoned (h5_writing).
         f.flush()
+        del made, g
         a[SHIFT_PENDING] = float(t_origin)
         f.flush()
     origin = float(a[SHIFT_PENDING])
@@ -831,20 +881,9 @@ def finish_in_place(path: str | Path, *, t_origin: float | None, attrs: dict[str
     at every step: the shift is :func:`shift_in_place`'s; the cut is recorded in
     :data:`RECOVERY_CUT` before anything is cut (a restart cuts the same); then the
     attributes and, last, ``finalised``.  Stream samples are cut at their end only."""
-    f = h5py.File(path, "r+", locking=False)
-    try:
-        out = _finish_open_file(f, t_origin=t_origin, attrs=attrs, need_steps=need_steps, stream_margin=stream_margin)
-    except BaseException:
-        # A failed write (a full disk) leaves HDF5 unable to close the file, and the
-        # interpreter would crash at exit: what it still writes goes to /dev/null.
-        _discard_writes(f)
-        try:
-            f.close()
-        except Exception:  # noqa: BLE001
-            pass
-        raise
-    f.close()
-    return out
+    with h5_writing(path, "r+") as f:
+        return _finish_open_file(f, t_origin=t_origin, attrs=attrs, need_steps=need_steps,
+                                 stream_margin=stream_margin)
 
 
 def _finish_open_file(f: h5py.File, *, t_origin: float | None, attrs: dict[str, Any], need_steps: bool,
