@@ -23,7 +23,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Iterator
@@ -279,49 +278,19 @@ def output_folder(out: str | Path, *, overwrite: bool = False, inputs: Iterable[
             raise write_error(out, e) from None
 
 
-def _discard_writes(f: h5py.File) -> None:
-    """Point the descriptor of ``f`` (sec2 driver) at /dev/null: what HDF5 still wants to
-    write is dropped, so its close succeeds.  Without this, an HDF5 file whose close fails
-    (a full disk) stays open in the library and the interpreter segfaults at exit (rc 139);
-    :func:`squeezelab.episodes._discard_writes` does the same for the trial writer."""
-    try:
-        fd = f.id.get_vfd_handle()
-        null = os.open(os.devnull, os.O_RDWR)
-    except Exception:  # noqa: BLE001 - not a plain file descriptor: nothing to do
-        return
-    try:
-        if isinstance(fd, int) and fd >= 0:
-            os.dup2(null, fd)
-    except OSError:
-        pass
-    finally:
-        os.close(null)
-
-
 @contextlib.contextmanager
 def h5_file(path: str | Path, mode: str = "w") -> Iterator[h5py.File]:
-    """An HDF5 file written for an export or a merge.  Its data reaches the disk at the
-    latest at the close; when a write or the close fails, the file's last writes are
-    dropped (:func:`_discard_writes`) so that it closes, and the error (an OSError naming
-    the file) goes on: the caller's temporary folder is removed with it."""
+    """An HDF5 file written for an export or a merge (:func:`squeezelab.episodes.h5_writing`:
+    flushed and closed at the end; after a failed write, its close, or a full disk, it is
+    abandoned so the interpreter never crashes at exit).  A failure goes on as an OSError
+    naming the file: the caller's temporary folder is removed with it."""
     path = Path(path)
-    f = h5py.File(path, mode, locking=False)
     try:
-        yield f
-        f.flush()
-    except BaseException as e:
-        _discard_writes(f)
-        with contextlib.suppress(Exception):
-            f.close()
-        if isinstance(e, (OSError, RuntimeError)) and not isinstance(e, EpisodeError):
-            raise OSError(getattr(e, "errno", None) or 0, str(e), str(path)) from None
+        with _episodes.h5_writing(path, mode) as f:
+            yield f
+    except EpisodeError:
         raise
-    try:
-        f.close()
-    except Exception as e:  # noqa: BLE001 - HDF5 reports a failed final write as OSError or RuntimeError
-        _discard_writes(f)
-        with contextlib.suppress(Exception):
-            f.close()
+    except (OSError, RuntimeError) as e:
         raise OSError(getattr(e, "errno", None) or 0, str(e), str(path)) from None
 
 
