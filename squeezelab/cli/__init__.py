@@ -79,6 +79,13 @@ def main(argv: list[str] | None = None) -> int:
     from squeezelab.episodes import EpisodeError
     from squeezelab.outputs import OutputBusy, OutputRefused, OutputWriteError
 
+    # The project's one-line errors: (class, (label, exit code)), the first match wins (DatasetBusy
+    # is an OutputBusy): 2 for what the user can correct in the command, 1 for the data or a device.
+    one_line = (
+        (ConfigError, ("config error", 2)), (DatasetBusy, ("dataset busy", 2)), (OutputBusy, ("output busy", 2)),
+        (OutputRefused, ("error", 2)), (OutputWriteError, ("write error", 1)), (DatasetWriteError, ("write error", 1)),
+        (DeviceError, ("device error", 1)), (EpisodeError, ("data error", 1)),
+    )
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     _stop_signals_interrupt()
     _register()
@@ -87,32 +94,13 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as e:         # typer/click exit normally through SystemExit
         code = e.code
         return code if isinstance(code, int) else (0 if code is None else 1)
-    except ConfigError as e:
-        err_console.print(f"[red]config error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
-        return 2
-    except DatasetBusy as e:
-        err_console.print(f"[red]dataset busy:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
-        return 2
-    except OutputBusy as e:
-        err_console.print(f"[red]output busy:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
-        return 2
-    except OutputRefused as e:
-        err_console.print(f"[red]error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
-        return 2
-    except OutputWriteError as e:
-        err_console.print(f"[red]write error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
-        return 1
-    except DatasetWriteError as e:
-        err_console.print(f"[red]write error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
-        return 1
-    except DeviceError as e:
-        err_console.print(f"[red]device error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
-        if e.hint:
-            err_console.print(f"  hint: {escape(e.hint)}", highlight=False, soft_wrap=True)
-        return 1
-    except EpisodeError as e:
-        err_console.print(f"[red]data error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
-        return 1
+    except tuple(cls for cls, _ in one_line) as e:
+        label, code = next(lc for cls, lc in one_line if isinstance(e, cls))
+        err_console.print(f"[red]{label}:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
+        hint = getattr(e, "hint", None) if isinstance(e, DeviceError) else None
+        if hint:
+            err_console.print(f"  hint: {escape(hint)}", highlight=False, soft_wrap=True)
+        return code
     except KeyboardInterrupt:
         err_console.print("interrupted")
         return 130
