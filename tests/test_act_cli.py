@@ -17,6 +17,8 @@ from fakes.act import CAMERA, tiny_toml  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(320)         # 105 s loaded
 def test_train_then_eval_writes_valid_trials(act_data, tmp_path, capsys):
     cfg = tiny_toml(tmp_path / "tiny.toml", val_every=2, save_every=2)
     ck = tmp_path / "ckpt"
@@ -43,6 +45,8 @@ def test_train_then_eval_writes_valid_trials(act_data, tmp_path, capsys):
     assert "policy step: p50" in text
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(180)         # 55 s loaded
 def test_eval_a_checkpoint_file_with_ensembling(act_ckpt, tmp_path):
     cfg = tiny_toml(tmp_path / "tiny.toml")
     out = tmp_path / "eval"
@@ -53,6 +57,8 @@ def test_eval_a_checkpoint_file_with_ensembling(act_ckpt, tmp_path):
     assert float(ep.attrs["temporal_ensemble_coeff"]) == pytest.approx(0.01)
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(120)         # 19 s: run first, it trains act_ckpt and compiles its graph
 def test_mismatched_checkpoint_is_refused_exit_2(act_ckpt, tmp_path, capsys):
     cfg = tiny_toml(tmp_path / "big.toml", camera=(48, 64))
     code = main(["eval", "--checkpoint", str(act_ckpt), "--trials", "1", "--out", str(tmp_path / "e"),
@@ -81,6 +87,8 @@ def test_bad_checkpoint_and_data_errors(tmp_path, capsys):
     assert "needs a trained checkpoint" in capsys.readouterr().err
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(60)          # 13 s loaded
 def test_image_size_flag_resizes(act_data, tmp_path):
     cfg = tiny_toml(tmp_path / "tiny.toml")
     ck = tmp_path / "ck"

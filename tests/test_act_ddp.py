@@ -33,6 +33,8 @@ rank = int(os.environ["RANK"])
 """
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(90)          # 22 s loaded
 @pytest.mark.skipif(not dist.is_available() or not dist.is_gloo_available(), reason="no gloo backend")
 def test_two_cpu_ranks_hold_the_same_weights(act_data, tmp_path):
     helper = tmp_path / "ddp_helper.py"

@@ -154,6 +154,8 @@ def test_position_embeddings():
     assert len({tuple(r) for r in p.numpy().round(5).tolist()}) == 12
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(480)         # 157 s loaded
 def test_loss_falls_on_a_tiny_dataset(act_data):
     """A few dozen steps on three trials: the executed prediction (zero latent) fits the training
     chunks much better than at the start."""

@@ -60,6 +60,7 @@ class TickLog:
         self.answers.append(rec.agent_action)
 
 
+@pytest.mark.realtime
 async def test_slow_policy_keeps_deadlines_and_counts_overruns(act_ckpt):
     cfg = load_config(None, overrides={
         "rig.camera.height": CAMERA[0], "rig.camera.width": CAMERA[1], "rig.clock": "realtime"})

@@ -187,6 +187,8 @@ def test_act_runs_off_the_loop_from_a_worker_thread(act_ckpt):
 # -- OpenVINO ------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(150)         # 46 s loaded
 @needs_ov
 @pytest.mark.parametrize("precision", ["fp32", "bf16", "int8"])
 def test_openvino_actions_match_torch_fp32_on_heldout_frames(trained_ckpt, tmp_path, precision):
@@ -204,6 +206,8 @@ def test_openvino_actions_match_torch_fp32_on_heldout_frames(trained_ckpt, tmp_p
     assert worst <= ov_runtime.ACCURACY_TOL_STD, f"{precision}: {worst:.4f} action std"
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(120)         # 34 s loaded
 @needs_ov
 def test_openvino_graph_is_cached_beside_the_checkpoint_by_its_hash(trained_ckpt, tmp_path):
     ck = _own_copy(trained_ckpt, tmp_path)
@@ -235,6 +239,8 @@ def test_openvino_graph_is_cached_beside_the_checkpoint_by_its_hash(trained_ckpt
     assert not np.allclose(a3.predict_chunk(im, s), a1.predict_chunk(im, s), atol=1e-3)
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(120)         # 30 s loaded
 @needs_ov
 def test_int8_that_misses_its_accuracy_check_is_not_used(act_ckpt, tmp_path, monkeypatch):
     ck = _own_copy(act_ckpt, tmp_path)
@@ -258,6 +264,8 @@ def test_int8_without_training_frames_falls_back_and_says_why(act_ckpt, tmp_path
     assert "training" in agent.runtime_note and len(agent.runtime_note.splitlines()) == 1
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(120)         # 30 s loaded
 @needs_ov
 def test_eval_records_runtime_and_precision_in_every_trial(trained_ckpt, tmp_path):
     ck = _own_copy(trained_ckpt, tmp_path)
@@ -320,6 +328,8 @@ def _slow(monkeypatch, *, ov: dict[str, float], torch_s: float) -> None:
     monkeypatch.setattr(ACTAgent, "_torch_chunk", torch_chunk)
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(180)         # 54 s loaded
 @needs_ov
 def test_auto_keeps_the_fastest_of_int8_its_float_graph_and_torch(cached_copy, monkeypatch):
     ck = cached_copy
@@ -353,6 +363,8 @@ def test_auto_keeps_the_fastest_of_int8_its_float_graph_and_torch(cached_copy, m
             assert err <= ov_runtime.ACCURACY_TOL_STD, (winner, err)
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(90)          # 19 s
 @needs_ov
 def test_an_explicit_runtime_and_precision_are_used_as_given(cached_copy, monkeypatch):
     ck = cached_copy
@@ -389,6 +401,8 @@ class _PluginThatCannotCompile:
         return getattr(self._core, name)
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(60)          # 18 s loaded
 @needs_ov
 def test_an_int8_graph_the_plugin_cannot_compile_falls_back_to_float(trained_ckpt, tmp_path, monkeypatch):
     import openvino

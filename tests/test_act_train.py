@@ -134,6 +134,8 @@ def _weights(path: Path) -> dict:
     return load_checkpoint(path).weights
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(60)          # 12 s loaded
 def test_resume_continues_exactly(act_data, tmp_path):
     straight = tmp_path / "straight"
     train_tiny(act_data, straight, steps=6, val_every=3, save_every=3, dropout=0.1)
@@ -148,6 +150,8 @@ def test_resume_continues_exactly(act_data, tmp_path):
     assert load_checkpoint(split_run / "last.pt").meta["step"] == 6
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(90)          # 22 s loaded
 def test_a_budget_snapshot_is_the_shorter_run(act_data, tmp_path):
     """The checkpoint kept at step k of a longer run is the best.pt of a k-step run (no lr schedule)."""
     from squeezelab.training.act import snapshot_dir
@@ -203,6 +207,8 @@ def test_pretrained_backbone_is_loaded(act_data, tmp_path):
         train_tiny(act_data, tmp_path / "ck2", steps=1, pretrained_backbone=bad)
 
 
+@pytest.mark.realtime
+@pytest.mark.e2e
 def test_ctrl_c_saves_last_and_exits_0(act_data, tmp_path):
     cfg = tiny_toml(tmp_path / "tiny.toml", save_every=3, val_every=1000, steps=100000)
     out = tmp_path / "ck"

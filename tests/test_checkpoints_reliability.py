@@ -91,6 +91,8 @@ def test_no_best_pt_without_a_last_pt(act_data, tmp_path, monkeypatch):
     assert [n for n, _ in seen].count("last.pt") <= 2, seen
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(60)          # 14 s loaded
 def test_resume_from_a_folder_with_only_best_pt(act_data, tmp_path):
     out = tmp_path / "ck"
     train_tiny(act_data, out, steps=2, val_every=1, save_every=1000)
@@ -150,6 +152,9 @@ def _wait_for(proc: subprocess.Popen, path: Path, timeout: float = 120) -> None:
         time.sleep(0.2)
 
 
+@pytest.mark.realtime
+@pytest.mark.e2e
+@pytest.mark.timeout(60)          # 12 s loaded
 def test_second_writer_refused_and_sighup_saves_last(act_data, tmp_path, capsys):
     out = tmp_path / "ck"
     proc = _start_long_training(act_data, tmp_path, out)
@@ -325,6 +330,8 @@ def _in_mount_namespace(script: str) -> subprocess.CompletedProcess:
     return p
 
 
+@pytest.mark.e2e
+@pytest.mark.timeout(60)          # 15 s loaded
 def test_full_disk_and_read_only_folder_during_train(act_data, tmp_path):
     mnt = tmp_path / "mnt"
     mnt.mkdir()
@@ -377,6 +384,8 @@ def test_full_disk_and_read_only_folder_during_train(act_data, tmp_path):
     assert len([ln for ln in log.splitlines() if ln.strip()]) == 1, log
 
 
+@pytest.mark.realtime
+@pytest.mark.e2e
 def test_a_terminal_that_closes_stops_the_training_like_sigterm(act_data, tmp_path):
     """The window is closed (the pty's master goes away): SIGHUP to the run, and writes to the terminal
     fail with EIO.  The run (its progress bar on that terminal) stops at its step boundary, saves
@@ -429,6 +438,7 @@ def test_a_terminal_that_closes_stops_the_training_like_sigterm(act_data, tmp_pa
     assert not list(out.glob(".*.tmp"))
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not torch.distributed.is_available() or not torch.distributed.is_gloo_available(),
                     reason="no gloo backend")
 def test_a_busy_folder_stops_every_torchrun_rank(act_data, tmp_path):

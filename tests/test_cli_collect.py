@@ -64,6 +64,9 @@ def test_python_dash_m_works():
     assert r.returncode == 0 and "collect" in r.stdout
 
 
+@pytest.mark.realtime
+@pytest.mark.e2e
+@pytest.mark.timeout(60)          # 11 s loaded
 def test_ctrl_c_in_real_time_keeps_the_trial_and_exits_0(tmp_path):
     out = tmp_path / "rt"
     fast = ["--set", "sim.devices.arm.grasp_s=0.2", "--set", "sim.devices.arm.lift_s=0.2",
@@ -91,6 +94,9 @@ def test_ctrl_c_in_real_time_keeps_the_trial_and_exits_0(tmp_path):
     assert "interrupted" in stdout
 
 
+@pytest.mark.realtime
+@pytest.mark.e2e
+@pytest.mark.timeout(60)          # 7 s
 def test_recovery_is_reported_once(tmp_path):
     """A run killed mid-trial leaves a ``.partial``; the next start recovers it and says so
     once (Dataset.open logs it at INFO only; the session prints it), not on stdout and stderr both."""

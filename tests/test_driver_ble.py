@@ -99,6 +99,7 @@ class Running:
 # ---------------------------------------------------------------------------
 
 
+@pytest.mark.realtime
 async def test_fake_backend_round_trip(rig) -> None:
     """The fake is honest to bleak: scan, connect, notify and read through BleakScanner/BleakClient."""
     air, bottle, backends = rig
@@ -117,6 +118,7 @@ async def test_fake_backend_round_trip(rig) -> None:
     assert not bottle.connected and bottle.advertising
 
 
+@pytest.mark.realtime
 async def test_decoding_rate_and_timestamps(rig, clock: RealtimeClock) -> None:
     air, bottle, backends = rig
     async with Running(BleBottle(cfg_for(bottle), clock, backends)) as dev:
@@ -137,6 +139,7 @@ async def test_decoding_rate_and_timestamps(rig, clock: RealtimeClock) -> None:
     assert dev.pressure.dropped == 0
 
 
+@pytest.mark.realtime
 async def test_connect_by_name(rig, clock: RealtimeClock) -> None:
     air, bottle, backends = rig
     async with Running(BleBottle(cfg_for(bottle, address=None, name=bottle.name), clock, backends)) as dev:
@@ -147,6 +150,7 @@ async def test_connect_by_name(rig, clock: RealtimeClock) -> None:
     assert "not found" in str(err.value) and "switched on" in err.value.hint
 
 
+@pytest.mark.realtime
 async def test_malformed_payloads_are_counted_drops(rig, clock: RealtimeClock,
                                                     caplog: pytest.LogCaptureFixture) -> None:
     air, bottle, backends = rig
@@ -171,6 +175,7 @@ async def test_malformed_payloads_are_counted_drops(rig, clock: RealtimeClock,
     assert "dropped notification" in caplog.text
 
 
+@pytest.mark.realtime
 async def test_link_drop_sets_link_down_at_once_then_reconnects(rig, clock: RealtimeClock) -> None:
     air, bottle, backends = rig
     async with Running(BleBottle(cfg_for(bottle), clock, backends)) as dev:
@@ -186,6 +191,7 @@ async def test_link_drop_sets_link_down_at_once_then_reconnects(rig, clock: Real
     assert air.scans > scans                                        # re-scanned before reconnecting
 
 
+@pytest.mark.realtime
 async def test_reconnect_backs_off_while_the_bottle_is_away(rig, clock: RealtimeClock,
                                                             caplog: pytest.LogCaptureFixture) -> None:
     air, bottle, backends = rig
@@ -201,6 +207,7 @@ async def test_reconnect_backs_off_while_the_bottle_is_away(rig, clock: Realtime
     assert air.scans - scans == failed + 1
 
 
+@pytest.mark.realtime
 async def test_stale_then_silent_link_is_reconnected(rig, clock: RealtimeClock) -> None:
     air, bottle, backends = rig
     async with Running(BleBottle(cfg_for(bottle), clock, backends)) as dev:
@@ -215,6 +222,7 @@ async def test_stale_then_silent_link_is_reconnected(rig, clock: RealtimeClock) 
     assert dev.connects >= 2
 
 
+@pytest.mark.realtime
 async def test_disconnect_is_final_and_idempotent(rig, clock: RealtimeClock) -> None:
     air, bottle, backends = rig
     dev = BleBottle(cfg_for(bottle), clock, backends)
@@ -226,6 +234,7 @@ async def test_disconnect_is_final_and_idempotent(rig, clock: RealtimeClock) -> 
     assert not bottle.connected and not dev.link_up and air.connect_attempts == attempts
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("broken, words", [("adapter", "adapter"), ("bluez", "BlueZ")])
 async def test_no_bluetooth_stack_is_a_clear_error(rig, clock: RealtimeClock, broken: str, words: str) -> None:
     air, bottle, backends = rig
@@ -235,6 +244,7 @@ async def test_no_bluetooth_stack_is_a_clear_error(rig, clock: RealtimeClock, br
     assert words in err.value.hint
 
 
+@pytest.mark.realtime
 async def test_probe(rig, clock: RealtimeClock, monkeypatch: pytest.MonkeyPatch) -> None:
     air, bottle, backends = rig
     monkeypatch.setattr(ble_bottle, "DEFAULT_BACKENDS", backends)

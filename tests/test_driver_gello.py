@@ -25,8 +25,6 @@ from squeezelab.devices import DeviceError
 from squeezelab.drivers import gello_trigger
 from squeezelab.drivers.gello_trigger import GelloTrigger, squeeze
 
-pytestmark = pytest.mark.timeout(60)
-
 
 def clock() -> RealtimeClock:
     return RealtimeClock(switch_interval_s=None)
@@ -61,6 +59,7 @@ def test_crc_and_stuffing_follow_the_protocol() -> None:
     assert unstuff(stuff(b"\xff\xff\xfd\xff\xff\xfd")) == b"\xff\xff\xfd\xff\xff\xfd"
 
 
+@pytest.mark.realtime
 def test_the_fake_serves_ping_read_and_sync_read_to_the_sdk() -> None:
     with FakeDynamixelBus(7, 8) as bus:
         bus.servo(7).position = 1234
@@ -92,6 +91,7 @@ def test_squeeze_mapping() -> None:
     assert squeeze(40.0, 20.0, -22.0) == 0.0 and squeeze(-60.0, 20.0, -22.0) == 1.0
 
 
+@pytest.mark.realtime
 async def test_reads_position_and_publishes_the_squeeze() -> None:
     with FakeDynamixelBus(7) as bus:
         bus.servo().set_degrees(-1.0)           # halfway between 20 and -22
@@ -111,6 +111,7 @@ async def test_reads_position_and_publishes_the_squeeze() -> None:
             await trig.disconnect()
 
 
+@pytest.mark.realtime
 async def test_poll_rate_is_at_least_100_hz_and_timestamps_increase() -> None:
     with FakeDynamixelBus(7) as bus:
         trig = GelloTrigger(trigger_cfg(bus, poll_hz=200.0), clock())
@@ -131,6 +132,7 @@ async def test_poll_rate_is_at_least_100_hz_and_timestamps_increase() -> None:
             await trig.disconnect()
 
 
+@pytest.mark.realtime
 async def test_byte_stuffed_positions_come_through() -> None:
     with FakeDynamixelBus(7) as bus:
         bus.servo().position = -131073          # 0xFFFDFFFF: on the wire FF FF FD FD FF
@@ -144,6 +146,7 @@ async def test_byte_stuffed_positions_come_through() -> None:
             await trig.disconnect()
 
 
+@pytest.mark.realtime
 async def test_corrupt_packets_are_counted_and_dropped() -> None:
     with FakeDynamixelBus(7) as bus:
         trig = GelloTrigger(trigger_cfg(bus), clock())
@@ -159,6 +162,7 @@ async def test_corrupt_packets_are_counted_and_dropped() -> None:
             await trig.disconnect()
 
 
+@pytest.mark.realtime
 async def test_a_silent_servo_goes_stale_with_counted_errors_then_recovers() -> None:
     with FakeDynamixelBus(7) as bus:
         trig = GelloTrigger(trigger_cfg(bus), clock())
@@ -177,6 +181,7 @@ async def test_a_silent_servo_goes_stale_with_counted_errors_then_recovers() -> 
             await trig.disconnect()
 
 
+@pytest.mark.realtime
 async def test_servo_error_bits_are_reported() -> None:
     with FakeDynamixelBus(7) as bus:
         bus.servo().error = 0x80                # hardware alert: data still valid
@@ -191,6 +196,7 @@ async def test_servo_error_bits_are_reported() -> None:
             await trig.disconnect()
 
 
+@pytest.mark.realtime
 async def test_connect_without_a_servo_fails_with_a_hint() -> None:
     with FakeDynamixelBus(3) as bus:            # id 7 is not on this bus
         trig = GelloTrigger(trigger_cfg(bus), clock())
@@ -202,6 +208,7 @@ async def test_connect_without_a_servo_fails_with_a_hint() -> None:
         await trig.connect()
 
 
+@pytest.mark.realtime
 async def test_probe() -> None:
     with FakeDynamixelBus(7) as bus:
         bus.servo().set_degrees(5.0)
@@ -264,6 +271,7 @@ def run_cli(args: list[str], monkeypatch: pytest.MonkeyPatch, actions: list) -> 
     return main(args)
 
 
+@pytest.mark.realtime
 def test_calibrate_trigger_writes_the_two_angles_and_keeps_the_rest(tmp_path: Path, monkeypatch, capsys) -> None:
     with FakeDynamixelBus(7) as bus:
         path = tmp_path / "rig.toml"
@@ -285,6 +293,7 @@ def test_calibrate_trigger_writes_the_two_angles_and_keeps_the_rest(tmp_path: Pa
     assert "Wrote open_deg" in out
 
 
+@pytest.mark.realtime
 def test_calibrate_trigger_refuses_a_trigger_that_did_not_move(tmp_path: Path, monkeypatch, capsys) -> None:
     with FakeDynamixelBus(7) as bus:
         path = tmp_path / "rig.toml"

@@ -88,6 +88,7 @@ def kern_cfg(port: str, **kw) -> KernScaleConfig:
     return KernScaleConfig(port=port, answer_timeout_s=WAIT, tare_timeout_s=WAIT, **kw)
 
 
+@pytest.mark.realtime
 async def test_continuous_readings_in_order(clock: RealtimeClock) -> None:
     values = iter(range(10_000))
     with FakeKernScale(rate_hz=20.0, weight=lambda: 100.0 + 0.1 * next(values)) as fake:
@@ -107,6 +108,7 @@ async def test_continuous_readings_in_order(clock: RealtimeClock) -> None:
     assert dev.weight.dropped <= 1                  # at most the line cut when the port opened
 
 
+@pytest.mark.realtime
 async def test_garbage_and_split_lines(clock: RealtimeClock) -> None:
     with FakeKernScale(rate_hz=20.0, weight=lambda: 42.0, split=True) as fake:
         dev = KernScale(kern_cfg(fake.port), clock)
@@ -126,6 +128,7 @@ async def test_garbage_and_split_lines(clock: RealtimeClock) -> None:
     assert dev._reader is None                      # disconnected cleanly
 
 
+@pytest.mark.realtime
 async def test_error_lines_counted_and_logged(clock: RealtimeClock, caplog: pytest.LogCaptureFixture) -> None:
     with FakeKernScale(rate_hz=20.0, weight=lambda: 5.0) as fake:
         dev = KernScale(kern_cfg(fake.port), clock)
@@ -146,6 +149,7 @@ async def test_error_lines_counted_and_logged(clock: RealtimeClock, caplog: pyte
     assert "3 Error" in status.detail
 
 
+@pytest.mark.realtime
 async def test_unstable_flag(clock: RealtimeClock) -> None:
     flips = iter(range(10_000))
     with FakeKernScale(rate_hz=20.0, weight=lambda: 7.5, stable=lambda: next(flips) % 3 != 0) as fake:
@@ -160,6 +164,7 @@ async def test_unstable_flag(clock: RealtimeClock) -> None:
     assert {s for _, s in got} == {True, False}
 
 
+@pytest.mark.realtime
 async def test_polled_mode_sends_bare_w(clock: RealtimeClock) -> None:
     with FakeKernScale(mode="polled", weight=lambda: 250.0) as fake:
         dev = KernScale(kern_cfg(fake.port, mode="polled", poll_hz=10.0), clock)
@@ -175,6 +180,7 @@ async def test_polled_mode_sends_bare_w(clock: RealtimeClock) -> None:
     assert {g for g, _ in published(dev)} == {250.0}
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("mode", ["continuous", "polled"])
 async def test_tare(clock: RealtimeClock, mode: str) -> None:
     with FakeKernScale(mode=mode, rate_hz=20.0, weight=lambda: 100.0) as fake:
@@ -194,6 +200,7 @@ async def test_tare(clock: RealtimeClock, mode: str) -> None:
     assert after.t > t_sent and after.value.grams == 0.0
 
 
+@pytest.mark.realtime
 async def test_unplug_and_replug(clock: RealtimeClock) -> None:
     with FakeKernScale(rate_hz=20.0, weight=lambda: 3.0) as fake:
         dev = KernScale(kern_cfg(fake.port), clock)
@@ -212,6 +219,7 @@ async def test_unplug_and_replug(clock: RealtimeClock) -> None:
     assert dev._reader is None
 
 
+@pytest.mark.realtime
 async def test_no_answer_hints_at_mode_and_baud(clock: RealtimeClock) -> None:
     with FakeKernScale(mode="polled") as fake:       # a scale not set to AU PC stays silent
         dev = KernScale(KernScaleConfig(port=fake.port, answer_timeout_s=0.5), clock)
@@ -234,6 +242,7 @@ def test_port_hints() -> None:
     assert "in use" in port_hint(OSError(errno.EBUSY, "busy"), "/dev/ttyUSB0")
 
 
+@pytest.mark.realtime
 async def test_probe(clock: RealtimeClock, tmp_path) -> None:
     with FakeKernScale(rate_hz=20.0, weight=lambda: 1.0) as fake:
         ok = await kern_scale.probe(KernScaleConfig(port=fake.port), clock, 3.0)

@@ -198,6 +198,7 @@ def tactile_cfg(port: str, calibration: str | None, **kw) -> MagTouchConfig:
 BASE = [2, -1, 65534, 0x5520, 1200, -400, 30000, 8000, 100, 65535, 0, 500]
 
 
+@pytest.mark.realtime
 async def test_forces_from_known_fields(clock: RealtimeClock, tmp_path: Path) -> None:
     cal = poly_calibration()
     src = Source(BASE)
@@ -226,6 +227,7 @@ async def test_forces_from_known_fields(clock: RealtimeClock, tmp_path: Path) ->
     assert dev.forces.rate_hz() > 20.0
 
 
+@pytest.mark.realtime
 async def test_resync_after_corruption_on_the_wire(clock: RealtimeClock, tmp_path: Path) -> None:
     cal = mc.linear(0.01)
     path = str(mc.save(tmp_path / "lin.json", cal))
@@ -263,6 +265,7 @@ async def test_resync_after_corruption_on_the_wire(clock: RealtimeClock, tmp_pat
     assert dev._reader is None
 
 
+@pytest.mark.realtime
 async def test_overflow_correction_on_the_wire(clock: RealtimeClock, tmp_path: Path) -> None:
     """Counts travel 6000 LSB across the 16-bit wrap (slewing 1000 a frame): forces stay continuous."""
     path = str(mc.save(tmp_path / "lin.npz", mc.linear(0.002)))
@@ -287,6 +290,7 @@ async def test_overflow_correction_on_the_wire(clock: RealtimeClock, tmp_path: P
     assert dev.forces.drop_reasons.get("implausible jump", 0) == 0
 
 
+@pytest.mark.realtime
 async def test_refuses_without_a_usable_calibration(clock: RealtimeClock, tmp_path: Path) -> None:
     pickled = tmp_path / "model.npz"
     pickled.write_bytes(pickle.dumps({"coef": [1.0]}))
@@ -300,6 +304,7 @@ async def test_refuses_without_a_usable_calibration(clock: RealtimeClock, tmp_pa
             assert dev._reader is None and not dev.connected
 
 
+@pytest.mark.realtime
 async def test_probe(clock: RealtimeClock, tmp_path: Path) -> None:
     with FakeFingertip(rate_hz=200.0) as fake:
         cfg = tactile_cfg(fake.port, str(mc.save(tmp_path / "c.npz", mc.linear(0.01))))

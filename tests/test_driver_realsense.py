@@ -27,8 +27,6 @@ from squeezelab.devices import DeviceError
 from squeezelab.drivers import realsense
 from squeezelab.drivers.realsense import RealSenseCamera, Resizer, axis_weights, crop_box
 
-pytestmark = pytest.mark.timeout(60)
-
 W, H, FPS = 640, 480, 30
 
 
@@ -141,6 +139,7 @@ def test_resizer_averages_exact_blocks_and_preserves_a_constant() -> None:
 # ---------------------------------------------------------------------------
 
 
+@pytest.mark.realtime
 async def test_recorded_frames_come_out_resized_in_order(tmp_path: Path) -> None:
     base = pattern(60, 80, seed=2)
     frames = [upscaled(base + np.uint8(10 * i), 8) for i in range(8)]
@@ -163,6 +162,7 @@ async def test_recorded_frames_come_out_resized_in_order(tmp_path: Path) -> None
     assert cam.frame_number == indices[-1]
 
 
+@pytest.mark.realtime
 async def test_crop_removes_the_border_for_a_wider_policy(tmp_path: Path) -> None:
     inner = pattern(40, 80, seed=3)
     img = np.full((H, W, 3), 255, np.uint8)          # a border no output pixel may see
@@ -173,6 +173,7 @@ async def test_crop_removes_the_border_for_a_wider_policy(tmp_path: Path) -> Non
     assert np.array_equal(got[-1].value, inner)
 
 
+@pytest.mark.realtime
 async def test_bgr_frames_are_delivered_as_rgb(tmp_path: Path) -> None:
     rgb = pattern(60, 80, seed=4)
     path = record(tmp_path / "bgr.db3", [upscaled(rgb[:, :, ::-1], 8)] * 3, fmt="bgr8")
@@ -181,6 +182,7 @@ async def test_bgr_frames_are_delivered_as_rgb(tmp_path: Path) -> None:
     assert np.array_equal(got[-1].value, rgb)
 
 
+@pytest.mark.realtime
 async def test_a_camera_that_stops_delivering_goes_stale(tmp_path: Path) -> None:
     path = record(tmp_path / "short.db3", [upscaled(pattern(60, 80, seed=5), 8)] * 4)
     cam = RealSenseCamera(cam_cfg(path, playback_realtime=True), clock())
@@ -200,6 +202,7 @@ async def test_a_camera_that_stops_delivering_goes_stale(tmp_path: Path) -> None
     assert cam._thread is None
 
 
+@pytest.mark.realtime
 async def test_a_mode_the_stream_does_not_have_is_a_clear_error(tmp_path: Path) -> None:
     path = record(tmp_path / "mode.db3", [np.zeros((H, W, 3), np.uint8)] * 2)
     cam = RealSenseCamera(cam_cfg(path, capture_width=480, capture_height=340), clock())
@@ -221,6 +224,7 @@ def config_with(camera: RealSenseConfig) -> Config:
     return cfg
 
 
+@pytest.mark.realtime
 async def test_probe_of_the_live_camera_returns_within_the_timeout() -> None:
     t0 = time.monotonic()
     st = await realsense.probe(RealSenseConfig(), clock(), timeout=5.0)
@@ -231,6 +235,7 @@ async def test_probe_of_the_live_camera_returns_within_the_timeout() -> None:
         assert st.connected and "USB" in st.detail
 
 
+@pytest.mark.realtime
 async def test_probe_of_a_recording(tmp_path: Path) -> None:
     path = record(tmp_path / "probe.db3", [np.zeros((H, W, 3), np.uint8)] * 30)
     st = await realsense.probe(cam_cfg(path, playback_realtime=True), clock(), timeout=4.0)

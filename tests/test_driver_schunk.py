@@ -25,8 +25,6 @@ from squeezelab.devices import DeviceError
 from squeezelab.drivers import schunk_egk
 from squeezelab.drivers.schunk_egk import SchunkEGK, decode, describe_error, encode
 
-pytestmark = pytest.mark.timeout(60)
-
 
 def clock() -> RealtimeClock:
     return RealtimeClock(switch_interval_s=None)
@@ -92,6 +90,7 @@ def test_error_codes_are_decoded_and_unknown_ones_shown_in_hex() -> None:
 # ---------------------------------------------------------------------------
 
 
+@pytest.mark.realtime
 async def test_connect_reads_the_stroke_and_acknowledges() -> None:
     async with rig({"max_pos": 75.0, "start_pos": 15.0}) as (fake, g, _):
         assert g.max_pos == pytest.approx(75.0)
@@ -102,6 +101,7 @@ async def test_connect_reads_the_stroke_and_acknowledges() -> None:
         assert s is not None and s.value == pytest.approx(75.0 - 15.0, abs=1e-4)
 
 
+@pytest.mark.realtime
 async def test_command_moves_the_jaws_to_the_width() -> None:
     async with rig({"max_pos": 80.0, "start_pos": 0.0, "max_vel": 200.0}) as (fake, g, _):
         ok = await g.move_to(52.0, 150.0, tol_mm=0.05, timeout=10.0)
@@ -112,6 +112,7 @@ async def test_command_moves_the_jaws_to_the_width() -> None:
         assert CMD_MOVE_POS in fake.commands
 
 
+@pytest.mark.realtime
 async def test_command_returns_without_bus_traffic_and_the_latest_target_wins() -> None:
     async with rig({"max_pos": 80.0, "max_vel": 200.0}) as (fake, g, _):
         await until(lambda: fake.pos_reads > 2)
@@ -124,6 +125,7 @@ async def test_command_returns_without_bus_traffic_and_the_latest_target_wins() 
         assert [m[0] for m in fake.moves] == [pytest.approx(40.0)]   # 80 - 40; the 70 mm target never went out
 
 
+@pytest.mark.realtime
 async def test_keep_alive_polls_keep_the_module_from_dropping_communication() -> None:
     async with rig({"comm_timeout_s": 0.5}) as (fake, g, _):
         # the fake counts a read when it answers; the driver publishes it only after parsing
@@ -149,6 +151,7 @@ async def test_keep_alive_polls_keep_the_module_from_dropping_communication() ->
 # ---------------------------------------------------------------------------
 
 
+@pytest.mark.realtime
 async def test_an_error_code_faults_the_gripper_until_acknowledged() -> None:
     async with rig() as (fake, g, task):
         fake.inject_error(0x6D)                 # motor temperature too high
@@ -164,6 +167,7 @@ async def test_an_error_code_faults_the_gripper_until_acknowledged() -> None:
         assert not task.done()
 
 
+@pytest.mark.realtime
 async def test_an_error_ack_cannot_clear_stays_a_fault() -> None:
     async with rig({"sticky_error": True}) as (fake, g, _):
         fake.inject_error(0x7E)                 # power stage
@@ -174,6 +178,7 @@ async def test_an_error_ack_cannot_clear_stays_a_fault() -> None:
             await g.command(10.0, 10.0)
 
 
+@pytest.mark.realtime
 async def test_a_blocked_move_is_re_acknowledged_then_faults_after_max_reacks() -> None:
     fake_kw = {"max_pos": 80.0, "block_at": 30.0, "max_vel": 200.0}
     async with rig(fake_kw, max_reacks=2, reack_window_s=600.0) as (fake, g, _):
@@ -199,6 +204,7 @@ async def test_a_blocked_move_is_re_acknowledged_then_faults_after_max_reacks() 
             await g.command(20.0, 10.0)
 
 
+@pytest.mark.realtime
 async def test_stop_sends_stop() -> None:
     async with rig({"max_pos": 80.0, "max_vel": 5.0}) as (fake, g, _):
         await g.command(10.0, 5.0)
@@ -213,6 +219,7 @@ async def test_stop_sends_stop() -> None:
 # ---------------------------------------------------------------------------
 
 
+@pytest.mark.realtime
 async def test_silence_makes_the_width_stale_without_crashing_then_recovers() -> None:
     async with rig(stale_after_s=0.3) as (fake, g, task):
         assert await until(lambda: g.link_up and g.is_fresh())
@@ -227,6 +234,7 @@ async def test_silence_makes_the_width_stale_without_crashing_then_recovers() ->
         assert not task.done()
 
 
+@pytest.mark.realtime
 async def test_corrupt_crc_is_counted_and_dropped() -> None:
     async with rig() as (fake, g, task):
         await until(lambda: fake.pos_reads > 3)
@@ -239,6 +247,7 @@ async def test_corrupt_crc_is_counted_and_dropped() -> None:
         assert not task.done()
 
 
+@pytest.mark.realtime
 async def test_wrong_slave_id_fails_connect_with_a_hint() -> None:
     fake = await FakeBKS(slave=12).start()
     try:
@@ -269,6 +278,7 @@ def config_with(gripper: SchunkConfig) -> Config:
     return cfg
 
 
+@pytest.mark.realtime
 async def test_probe_reports_a_live_gripper() -> None:
     fake = await FakeBKS().start()
     try:
@@ -280,6 +290,7 @@ async def test_probe_reports_a_live_gripper() -> None:
         await fake.stop()
 
 
+@pytest.mark.realtime
 async def test_probe_returns_within_its_timeout_when_nothing_answers() -> None:
     fake = await FakeBKS().start()
     fake.silent = True

@@ -37,8 +37,6 @@ from squeezelab.devices import DeviceError
 from squeezelab.drivers import ur3
 from squeezelab.drivers.ur3 import UR3Arm
 
-pytestmark = pytest.mark.timeout(90)
-
 HOME = [0.30, -0.20, 0.25, 0.0, 3.1416, 0.0]
 GRASP = [0.30, -0.20, 0.15, 0.0, 3.1416, 0.0]
 ABOVE = [0.35, -0.10, 0.25, 0.0, 3.1416, 0.0]
@@ -86,6 +84,7 @@ async def until(cond, timeout: float = 20.0) -> bool:
     return True
 
 
+@pytest.mark.realtime
 async def test_connect_receives_the_real_rtde_state_in_a_child_process(fake: FakeURController) -> None:
     arm = UR3Arm(arm_cfg(fake.host), clock())
     await arm.connect()
@@ -106,6 +105,7 @@ async def test_connect_receives_the_real_rtde_state_in_a_child_process(fake: Fak
     assert not arm.child_alive()
 
 
+@pytest.mark.realtime
 async def test_move_l_to_a_pose_with_progress(fake: FakeURController) -> None:
     arm = UR3Arm(arm_cfg(fake.host), clock())
     await arm.connect()
@@ -126,6 +126,7 @@ async def test_move_l_to_a_pose_with_progress(fake: FakeURController) -> None:
         await arm.disconnect()
 
 
+@pytest.mark.realtime
 async def test_move_j_to_a_joint_pose(fake: FakeURController) -> None:
     arm = UR3Arm(arm_cfg(fake.host, joint_speed=2.0), clock())
     await arm.connect()
@@ -139,6 +140,7 @@ async def test_move_j_to_a_joint_pose(fake: FakeURController) -> None:
         await arm.disconnect()
 
 
+@pytest.mark.realtime
 async def test_stop_ends_a_move_short_of_its_pose(fake: FakeURController) -> None:
     arm = UR3Arm(arm_cfg(fake.host, speed=0.02), clock())             # 0.1 m at 2 cm/s: 5 s
     await arm.connect()
@@ -154,6 +156,7 @@ async def test_stop_ends_a_move_short_of_its_pose(fake: FakeURController) -> Non
         await arm.disconnect()
 
 
+@pytest.mark.realtime
 async def test_a_protective_stop_during_a_move_is_an_error(fake: FakeURController) -> None:
     arm = UR3Arm(arm_cfg(fake.host, speed=0.02), clock())
     await arm.connect()
@@ -170,6 +173,8 @@ async def test_a_protective_stop_during_a_move_is_an_error(fake: FakeURControlle
         await arm.disconnect()
 
 
+@pytest.mark.realtime
+@pytest.mark.timeout(60)          # 6 s
 async def test_a_hung_call_kills_and_restarts_the_arm_process(fake: FakeURController) -> None:
     arm = UR3Arm(arm_cfg(fake.host, command_timeout_s=2.0), clock())
     await arm.connect()
@@ -191,6 +196,8 @@ async def test_a_hung_call_kills_and_restarts_the_arm_process(fake: FakeURContro
         await arm.disconnect()
 
 
+@pytest.mark.realtime
+@pytest.mark.timeout(60)          # 5 s
 async def test_a_frozen_idle_arm_process_is_replaced_by_the_watchdog(fake: FakeURController) -> None:
     arm = UR3Arm(arm_cfg(fake.host), clock())
     await arm.connect()
@@ -208,6 +215,7 @@ async def test_a_frozen_idle_arm_process_is_replaced_by_the_watchdog(fake: FakeU
         await arm.disconnect()
 
 
+@pytest.mark.realtime
 async def test_no_controller_at_the_address_is_a_clear_error() -> None:
     arm = UR3Arm(arm_cfg("127.3.2.1"), clock())      # nothing listens there: refused at once
     with pytest.raises(DeviceError) as e:
@@ -222,6 +230,7 @@ def config_with(arm: UR3Config) -> Config:
     return cfg
 
 
+@pytest.mark.realtime
 async def test_probe(fake: FakeURController) -> None:
     st = await ur3.probe(arm_cfg(fake.host), clock(), timeout=3.0)
     assert st.connected and st.hint is None and st.latency_s is not None
@@ -245,6 +254,7 @@ def _loopback_listener(backlog: int) -> socket.socket:
     pytest.fail("no free loopback address")
 
 
+@pytest.mark.realtime
 async def test_probe_times_out_on_a_silent_host() -> None:
     """The 'host does not answer' path: a loopback stand-in that accepts and never answers,
     and one whose accept queue is full so that the connection itself never completes

@@ -379,6 +379,7 @@ DISK_CASES = {
 }
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("case", sorted(DISK_CASES))
 @pytest.mark.parametrize("fault", ["full", "read-only"])
 def test_full_or_read_only_disk_is_one_line_and_leaves_nothing(big_src, tmp_path, case, fault):
@@ -395,6 +396,7 @@ def test_full_or_read_only_disk_is_one_line_and_leaves_nothing(big_src, tmp_path
     assert [x for x in left if not x.endswith(".lock")] == [], left       # nothing under OUT, no temporary
 
 
+@pytest.mark.e2e
 def test_collect_view_rrd_on_a_full_disk(tmp_path):
     """`--view rrd:` on a full disk left a truncated .rrd ("Missing RRD footer") under its name, exit 0."""
     mnt = tmp_path / "mnt"

@@ -36,7 +36,7 @@ from squeezelab.sim.fakelab.lab import FakeLab
 from squeezelab.sim.fakelab.magtouch import LSB
 from squeezelab.sim.fakelab.rtde import MOVEJ, MOVEL
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.realtime, pytest.mark.timeout(300)]
 
 SHORT = [
     "protocol.settle_s=0.6", "protocol.average_s=0.3", "protocol.equalise_s=0.3", "protocol.p_init=rest",

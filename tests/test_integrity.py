@@ -173,6 +173,9 @@ def _wait_for_partial(out: Path, timeout: float = 60.0, min_bytes: int = 20_000)
     raise AssertionError("the trial never started")
 
 
+@pytest.mark.realtime
+@pytest.mark.e2e
+@pytest.mark.timeout(60)          # 9 s
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT])
 def test_a_stop_signal_ends_the_run_as_ctrl_c_does(tmp_path: Path, sig: int) -> None:
     proc = _start_realtime(tmp_path)
@@ -192,6 +195,9 @@ def test_a_stop_signal_ends_the_run_as_ctrl_c_does(tmp_path: Path, sig: int) -> 
     assert "safe state" in " ".join(out.split())
 
 
+@pytest.mark.realtime
+@pytest.mark.e2e
+@pytest.mark.timeout(60)          # 8 s
 def test_after_sigkill_the_next_run_recovers_and_never_repeats_the_draws(tmp_path: Path) -> None:
     proc = _start_realtime(tmp_path)
     try:

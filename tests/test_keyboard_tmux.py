@@ -133,6 +133,9 @@ def _terminal_restored(stty_file: Path) -> None:
     assert "icanon" in words and "echo" in words, "the terminal was left in cbreak mode"
 
 
+@pytest.mark.realtime
+@pytest.mark.e2e
+@pytest.mark.timeout(90)          # 10 s
 @needs_tmux
 def test_keyboard_operator_squeezes_through_tmux(tmp_path: Path) -> None:
     out = tmp_path / "teleop"
@@ -164,6 +167,9 @@ def test_keyboard_operator_squeezes_through_tmux(tmp_path: Path) -> None:
         tmux.kill()
 
 
+@pytest.mark.realtime
+@pytest.mark.e2e
+@pytest.mark.timeout(60)          # 7 s
 @needs_tmux
 def test_q_ends_the_run_like_ctrl_c(tmp_path: Path) -> None:
     out = tmp_path / "teleop"

@@ -29,6 +29,8 @@ from squeezelab.drivers import magtouch_calibration as mc
 from squeezelab.episodes import BOTTLE_PRESSURE, list_episodes, read_episode
 from squeezelab.session import run_collection
 
+pytestmark = [pytest.mark.realtime, pytest.mark.timeout(60)]    # 7 s each
+
 SHORT = [
     "rig.camera.driver=none", "protocol.max_duration_s=1.5", "protocol.settle_s=0.5", "protocol.average_s=0.2",
     "protocol.equalise_s=0.2", "protocol.open_width_mm=70.0", "protocol.p_init=rest",

@@ -559,6 +559,7 @@ def _on_tmpfs(mnt: Path, argv: list[str], size_k: int, readonly: bool = False) -
     return _on_tmpfs_cmd(mnt, [PY, "-m", "squeezelab", *argv], size_k, readonly)
 
 
+@pytest.mark.e2e
 @needs_mount
 def test_score_plot_on_a_full_disk_and_a_read_only_folder(tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
@@ -576,6 +577,7 @@ def test_score_plot_on_a_full_disk_and_a_read_only_folder(tmp_path: Path) -> Non
     assert rc == 1 and "no space left on device" in _one_line(err) and left == [".t.png.lock"]
 
 
+@pytest.mark.e2e
 @needs_mount
 def test_tune_out_on_a_full_disk_and_a_read_only_folder(tmp_path: Path) -> None:
     mnt = tmp_path / "mnt"
@@ -625,6 +627,7 @@ def _on_tmpfs_cmd(mnt: Path, cmd: list[str], size_k: int, readonly: bool) -> tup
     return p.returncode, (mnt.parent / "stderr.txt").read_text(), listing.read_text().split()
 
 
+@pytest.mark.e2e
 @needs_mount
 def test_calibrate_trigger_on_a_full_disk_keeps_the_old_config_whole(tmp_path: Path) -> None:
     mnt = tmp_path / "mnt"
@@ -656,6 +659,7 @@ def test_calibrate_trigger_on_a_full_disk_keeps_the_old_config_whole(tmp_path: P
     assert left == ["rig.toml"]                                 # the old config, and no temporary
 
 
+@pytest.mark.e2e
 @needs_mount
 def test_reproduce_on_a_read_only_folder(tmp_path: Path) -> None:
     pytest.importorskip("torch")
@@ -676,6 +680,7 @@ def _fake_lab_runs() -> bool:
     return True
 
 
+@pytest.mark.e2e
 @needs_mount
 @pytest.mark.skipif(not _fake_lab_runs(), reason="the fake lab's SDKs (bleak, pyrealsense2 + libusb) do not load here")
 def test_fake_lab_on_a_full_folder(tmp_path: Path) -> None:

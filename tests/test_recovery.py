@@ -434,6 +434,8 @@ def run_killed(tmp_path: Path, mode: str, folder: Path, k: int) -> str | None:
     return r.stdout.split()[-1]
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(60)          # 5 s: some 40 subprocesses
 def test_sigkill_anywhere_in_the_recovery_gives_the_clean_recovery(tmp_path: Path) -> None:
     crashed = tmp_path / "crashed"
     make_partial(crashed, n=60)
@@ -460,6 +462,8 @@ def test_sigkill_anywhere_in_the_recovery_gives_the_clean_recovery(tmp_path: Pat
     assert killed_at >= 5                     # it did stop at every call of the sequence
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(60)          # 7 s: some 40 subprocesses
 def test_sigkill_anywhere_in_the_writers_finish_loses_nothing(tmp_path: Path) -> None:
     ref = verify(write_trial(tmp_path / "ref" / "episode_0000.hdf5"))
     outcomes = set()

@@ -23,6 +23,8 @@ def tiny_cfg():
     return cfg
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(300)         # 35 s loaded
 def test_the_study_runs_every_stage_writes_the_report_and_resumes(tmp_path):
     out = tmp_path / "study"
     console = Console(file=open(tmp_path / "log.txt", "w"), width=120)
@@ -57,6 +59,7 @@ def test_the_study_runs_every_stage_writes_the_report_and_resumes(tmp_path):
     assert [s for s in STAGES if not changed.is_done(s)] == ["eval_pi", "eval_teleop", "report"]
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)          # two whole toy studies and a third budget: ~3 min on 2 idle cores
 def test_seeds_and_a_budget_curve(tmp_path):
     """Two seeds, each a whole study with a budget curve; the report over them; adding a budget
@@ -133,6 +136,7 @@ def test_seeds_and_a_budget_curve(tmp_path):
     assert ("reused_from" in rec["eval_teleop-b9"]["summary"]) == (ids[9] in (ids[3], ids[6]))
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)          # a toy study, a tuned preset and two ablation trainings: ~2 min on 2 idle cores
 def test_generalisation_and_ablation_sections(tmp_path):
     """The optional stages: a bottle preset (the teacher tuned on it, both policies unchanged) and

@@ -150,6 +150,9 @@ def _clean(text: str) -> None:
 # ---------------------------------------------------------------------------
 
 
+@pytest.mark.realtime
+@pytest.mark.e2e
+@pytest.mark.timeout(60)          # 8 s
 def test_pty_that_goes_away_ends_the_run_like_ctrl_c(tmp_path: Path) -> None:
     """The pty's master closes (no SIGHUP: it is not the controlling terminal): every write to
     the terminal is EIO.  Before: exit 1 with an OSError traceback from the live display, and
@@ -199,6 +202,9 @@ def test_pty_that_goes_away_ends_the_run_like_ctrl_c(tmp_path: Path) -> None:
 needs_tmux = pytest.mark.skipif(shutil.which("tmux") is None, reason="tmux is not installed")
 
 
+@pytest.mark.realtime
+@pytest.mark.e2e
+@pytest.mark.timeout(60)          # 8 s
 @needs_tmux
 def test_killed_tmux_session_ends_the_run_like_ctrl_c(tmp_path: Path) -> None:
     """A terminal that really closes: the tmux session is killed, the pty goes away, SIGHUP
@@ -233,6 +239,9 @@ def test_killed_tmux_session_ends_the_run_like_ctrl_c(tmp_path: Path) -> None:
     assert "the trial in progress (trial 0) was kept" in " ".join(text.split())
 
 
+@pytest.mark.realtime
+@pytest.mark.e2e
+@pytest.mark.timeout(60)          # under 11 s loaded
 def test_repeated_sighup_never_aborts_the_safe_stop(tmp_path: Path) -> None:
     """Two SIGHUPs (a closing terminal sends more than one) stop as one does: the bottle is
     turned upright and placed, not left inverted as a second Ctrl-C would."""
@@ -256,6 +265,9 @@ def test_repeated_sighup_never_aborts_the_safe_stop(tmp_path: Path) -> None:
     _assert_one_interrupted_trial(out, "hangup")
 
 
+@pytest.mark.realtime
+@pytest.mark.e2e
+@pytest.mark.timeout(60)          # 15 s loaded
 def test_under_nohup_a_sighup_is_ignored(tmp_path: Path) -> None:
     """Started with SIGHUP ignored (``nohup``): the user asked the run to outlive the terminal,
     so a SIGHUP neither stops the run nor raises; the trial runs to its end."""
@@ -280,6 +292,9 @@ def test_under_nohup_a_sighup_is_ignored(tmp_path: Path) -> None:
 # ---------------------------------------------------------------------------
 
 
+@pytest.mark.realtime
+@pytest.mark.e2e
+@pytest.mark.timeout(60)          # 8 s
 def test_stdout_reader_gone_mid_trial_ends_the_run_like_ctrl_c(tmp_path: Path) -> None:
     """The reader of stdout goes away while a trial runs (``| head`` that has read enough):
     the run notices without writing, stops safely, says so on stderr, exit 0.  Before: the
@@ -323,6 +338,7 @@ def test_stdout_closed_before_the_run_collects_nothing_and_says_so(tmp_path: Pat
     assert "was kept" not in said
 
 
+@pytest.mark.e2e
 def test_stdout_into_head_exits_0_without_noise(tmp_path: Path) -> None:
     """``squeezelab collect ... | head -c 10`` as a user runs it: exit 0, every trial there, and
     nothing on stderr but our own line (if the pipe closed while we still wrote)."""
@@ -425,6 +441,9 @@ def _leave_a_crashed_trial(out: Path) -> None:
     assert list(out.glob(".episode_0000.hdf5.partial"))
 
 
+@pytest.mark.realtime
+@pytest.mark.e2e
+@pytest.mark.timeout(60)          # 7 s
 def test_sigterm_during_recovery_stops_the_run_and_the_recovery_completes(tmp_path: Path) -> None:
     """SIGTERM while Dataset.open recovers a crashed run's trial, landing in a finaliser (as in
     h5py's).  Before: swallowed ("Exception ignored in ... KeyboardInterrupt"), and the run
@@ -456,6 +475,7 @@ def test_sigterm_during_recovery_stops_the_run_and_the_recovery_completes(tmp_pa
     assert read_episode(out / "episode_0001.hdf5").complete
 
 
+@pytest.mark.realtime
 def test_sigterm_while_the_rig_starts_stops_before_the_first_trial(tmp_path: Path) -> None:
     out = tmp_path / "ds"
     state = tmp_path / "state.json"
@@ -579,6 +599,7 @@ def _run_on_tmpfs(tmp_path: Path, prep: str, argv: list[str]) -> tuple[subproces
     return p, (json.loads(state.read_text()) if state.exists() else {})
 
 
+@pytest.mark.e2e
 @needs_mounts
 @pytest.mark.parametrize("fault", ["erofs", "enospc"])
 def test_output_error_at_start_is_one_line(tmp_path: Path, fault: str) -> None:
@@ -601,6 +622,7 @@ def test_output_error_at_start_is_one_line(tmp_path: Path, fault: str) -> None:
     assert st["rc"] == 1 and st["end"] is None                    # no rig was started
 
 
+@pytest.mark.e2e
 @needs_mounts
 def test_full_disk_before_the_first_trial_leaves_the_rig_safe_and_exits_1(tmp_path: Path) -> None:
     """The folder and its locks exist but the disk is full: the run's manifest entry cannot be
