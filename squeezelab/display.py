@@ -30,6 +30,8 @@ from rich.panel import Panel
 from rich.table import Table
 from rich.text import Text
 
+from squeezelab.outputs import redirect_to_devnull
+
 #: The stop reason of a run whose standard output closed (a terminal or a pipe): like Ctrl-C.
 OUTPUT_CLOSED = "stdout closed"
 
@@ -123,16 +125,7 @@ class ConsoleStream:
             fd = self.stream.fileno()
         except (AttributeError, OSError, ValueError):
             return                                 # not a descriptor (pytest's capture): nothing flushes it at exit
-        try:
-            devnull = os.open(os.devnull, os.O_WRONLY)
-        except OSError:
-            return
-        try:
-            os.dup2(devnull, fd)
-        except OSError:
-            pass
-        finally:
-            os.close(devnull)
+        redirect_to_devnull(fd)
 
     def add_listener(self, fn: Callable[[str], None]) -> None:
         """Call ``fn(why)`` when the stream closes (at once if it already has); from any thread."""

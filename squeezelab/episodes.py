@@ -77,6 +77,7 @@ import numpy as np
 
 from squeezelab import SCHEMA_VERSION, __version__
 from squeezelab.clock import Clock, utc_timestamp
+from squeezelab.outputs import redirect_to_devnull
 
 # ---------------------------------------------------------------------------
 # Names
@@ -562,20 +563,7 @@ def _vfd_handle(f: h5py.File) -> int | None:
     return fd if isinstance(fd, int) and fd >= 0 else None
 
 
-def _discard_fd(fd: int | None) -> None:
-    """Point descriptor ``fd`` at /dev/null: what HDF5 still writes through it is dropped."""
-    if fd is None:
-        return
-    try:
-        null = os.open(os.devnull, os.O_RDWR)
-    except OSError:
-        return
-    try:
-        os.dup2(null, fd)
-    except OSError:
-        pass
-    finally:
-        os.close(null)
+_discard_fd = redirect_to_devnull     # what HDF5 still writes through the descriptor is dropped
 
 
 def discard_writes(f: h5py.File) -> None:

@@ -49,7 +49,7 @@ from typing import Iterable, Iterator
 __all__ = [
     "OutputBusy", "OutputRefused", "OutputWriteError", "OutputLock", "lock_output", "lock_file_for",
     "check_not_input", "publish_folder", "publish_file", "describe_oserror", "write_error", "umask",
-    "make_dir", "rename_noreplace", "atomic_write_text", "atomic_write_bytes",
+    "make_dir", "rename_noreplace", "atomic_write_text", "atomic_write_bytes", "fsync_path", "redirect_to_devnull",
 ]
 
 
@@ -299,13 +299,34 @@ def rename_noreplace(src: str | Path, dst: str | Path) -> None:
         os.unlink(src)
 
 
-def _fsync_path(p: Path) -> None:
+def fsync_path(p: str | Path) -> None:
+    """fsync a file or a folder by its path, best effort (a rename's durability: its folder)."""
     with contextlib.suppress(OSError):
         fd = os.open(p, os.O_RDONLY)
         try:
             os.fsync(fd)
         finally:
             os.close(fd)
+
+
+_fsync_path = fsync_path
+
+
+def redirect_to_devnull(fd: int | None) -> None:
+    """Point descriptor ``fd`` at /dev/null, best effort: whatever is still written through it
+    (HDF5's last writes to a full disk, a console's to a closed terminal) is dropped."""
+    if fd is None:
+        return
+    try:
+        null = os.open(os.devnull, os.O_RDWR)
+    except OSError:
+        return
+    try:
+        os.dup2(null, fd)
+    except OSError:
+        pass
+    finally:
+        os.close(null)
 
 
 def _fsync_tree(root: Path) -> None:

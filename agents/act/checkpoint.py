@@ -48,7 +48,7 @@ from pathlib import Path
 from typing import Any
 
 from squeezelab.agents.act._torch import torch
-from squeezelab.outputs import make_dir, write_error
+from squeezelab.outputs import fsync_path, make_dir, write_error
 
 FORMAT = "squeezelab-act"
 FORMAT_VERSION = 1
@@ -149,15 +149,6 @@ def _tmp_name(path: Path) -> Path:
     return path.with_name(f".{path.name}.{os.getpid()}.tmp")
 
 
-def _fsync_dir(folder: Path) -> None:
-    with contextlib.suppress(OSError):
-        fd = os.open(folder, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
 def save_checkpoint(path: str | Path, weights: dict[str, torch.Tensor], meta: dict[str, Any], *,
                     optimizer: dict[str, Any] | None = None, rng: dict[str, Any] | None = None) -> str:
     """Write a checkpoint atomically; returns its ``checkpoint_id`` (also stored in ``meta``).
@@ -195,7 +186,7 @@ def save_checkpoint(path: str | Path, weights: dict[str, torch.Tensor], meta: di
         with contextlib.suppress(OSError):
             if os.path.lexists(tmp):
                 tmp.unlink()
-    _fsync_dir(path.parent)
+    fsync_path(path.parent)
     return meta["checkpoint_id"]
 
 
@@ -216,7 +207,7 @@ def copy_checkpoint(src: str | Path, dst: str | Path) -> None:
         with contextlib.suppress(OSError):
             if os.path.lexists(tmp):
                 tmp.unlink()
-    _fsync_dir(dst.parent)
+    fsync_path(dst.parent)
 
 
 #: the temporaries of :func:`save_checkpoint` and :func:`copy_checkpoint`: ``.NAME.pt.<pid>.tmp``
